@@ -1,0 +1,1 @@
+"""torch checkpoint (StreamVGGT `.pth`, STream3R `.safetensors`) → stac-jax orbax checkpoint."""

@@ -1,0 +1,124 @@
+"""One biased-attention entry point for the whole model.
+
+`biased_attention(q, k, v, bias)` returns `(out, lse, colsum)`:
+
+  q    [B, T, H, D]   queries (T = tokens of the current chunk)
+  k, v [B, S, H, D]   keys / values attended (cache slots + current chunk)
+  bias [B, H, S]      additive per-key logit bias: 0 plain, log n merged, -inf empty slot
+                      (anything broadcastable to [B, H, S]; a rank-4 [B, H, T, S] is a dense bias)
+  out  [B, T, H, D]   attention output, in q's dtype
+  lse  [B, H, T]      natural-log log-sum-exp of the biased logits (float32)
+  colsum [B, H, S]    sum over (unmasked) queries of the softmax probabilities (float32)
+
+Edge cases: a query whose keys are all -inf gets out = 0, lse = -inf and adds 0 to colsum; a
+query with q_mask = 0 keeps its normal out / lse and is only left out of colsum.
+
+Implementations (`AttentionImpl`): the XLA path below (CPU, or on request) and the Pallas kernel
+in `pallas_kernels/` (Triton-lowered; chosen automatically when JAX's default backend is a GPU).
+"""
+from __future__ import annotations
+
+import enum
+import functools
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from pallas_kernels import BlockSizes
+from pallas_kernels import _backend
+from pallas_kernels import biased_attention as pallas_biased_attention
+from pallas_kernels.checks import check_inputs
+from pallas_kernels.reference import attend_block
+
+DEFAULT_QUERY_CHUNK = 512
+
+
+class AttentionImpl(enum.Enum):
+    """Which implementation `biased_attention` runs."""
+
+    AUTO = "auto"  # PALLAS on a GPU default backend, XLA otherwise
+    XLA = "xla"  # plain jnp, chunked over queries
+    PALLAS = "pallas"  # the Triton-lowered Pallas kernel, natively (GPU only)
+    PALLAS_INTERPRET = "pallas_interpret"  # the same kernel in Pallas interpret mode (any backend)
+
+
+def resolve_impl(impl: AttentionImpl) -> AttentionImpl:
+    """Turn AUTO into a concrete implementation; reject PALLAS without a GPU."""
+    if not isinstance(impl, AttentionImpl):
+        raise TypeError(f"impl must be an AttentionImpl, got {impl!r}")
+    on_gpu = _backend.gpu_available()
+    if impl is AttentionImpl.AUTO:
+        return AttentionImpl.PALLAS if on_gpu else AttentionImpl.XLA
+    if impl is AttentionImpl.PALLAS and not on_gpu:
+        raise ValueError(
+            f"AttentionImpl.PALLAS needs a GPU default backend, found {jax.default_backend()!r}; "
+            "use AttentionImpl.XLA or AttentionImpl.PALLAS_INTERPRET"
+        )
+    return impl
+
+
+def xla_biased_attention(q, k, v, bias, *, scale=None, q_mask=None, return_colsum=True,
+                         query_chunk: int | None = DEFAULT_QUERY_CHUNK):
+    """Plain-XLA biased attention with float32 softmax. Shapes in the module docstring.
+
+    Queries are processed `query_chunk` at a time (a `lax.scan`), which bounds the logits to
+    [B, H, query_chunk, S]; `query_chunk=None` does all T at once. Exact either way.
+    """
+    if query_chunk is not None and (not isinstance(query_chunk, int) or isinstance(query_chunk, bool)
+                                    or query_chunk < 1):
+        raise ValueError(f"query_chunk must be a positive int or None, got {query_chunk!r}")
+    x = check_inputs(q, k, v, bias, scale=scale, q_mask=q_mask)
+    if query_chunk is None or x.q.shape[1] <= query_chunk:
+        return attend_block(x.q, x.k, x.v, x.bias, scale=x.scale, weights=x.weights,
+                            return_colsum=bool(return_colsum))
+    return _chunked_attention(x.q, x.k, x.v, x.bias, x.weights, scale=x.scale,
+                              query_chunk=query_chunk, return_colsum=bool(return_colsum))
+
+
+@functools.partial(jax.jit, static_argnames=("scale", "query_chunk", "return_colsum"))
+def _chunked_attention(q, k, v, bias, weights, *, scale, query_chunk, return_colsum):
+    """`attend_block` over query chunks (a scan); T is padded to a chunk multiple with weight 0."""
+    b, t, h, d = q.shape
+    s = k.shape[1]
+    n = -(-t // query_chunk)
+    pad = n * query_chunk - t
+    w = jnp.ones((b, t), jnp.float32) if weights is None else weights
+    q_c = jnp.pad(q, ((0, 0), (0, pad), (0, 0), (0, 0))).reshape(b, n, query_chunk, h, d)
+    q_c = jnp.moveaxis(q_c, 1, 0)  # [n, B, c, H, D]
+    w_c = jnp.moveaxis(jnp.pad(w, ((0, 0), (0, pad))).reshape(b, n, query_chunk), 1, 0)  # [n, B, c]
+    dense = bias.ndim == 4
+    xs = (q_c, w_c)
+    if dense:
+        bias_c = jnp.pad(bias, ((0, 0), (0, 0), (0, pad), (0, 0))).reshape(b, h, n, query_chunk, s)
+        xs += (jnp.moveaxis(bias_c, 2, 0),)  # [n, B, H, c, S]
+
+    def step(colsum, xs_i):
+        q_i, w_i, *dense_bias_i = xs_i
+        bias_i = dense_bias_i[0] if dense else bias  # per-key bias is shared by all chunks
+        out_i, lse_i, cs_i = attend_block(q_i, k, v, bias_i, scale=scale, weights=w_i,
+                                          return_colsum=return_colsum)
+        return (colsum + cs_i if return_colsum else colsum), (out_i, lse_i)
+
+    colsum0 = jnp.zeros((b, h, s), jnp.float32)
+    colsum, (out_c, lse_c) = lax.scan(step, colsum0, xs)
+    out = jnp.moveaxis(out_c, 0, 1).reshape(b, n * query_chunk, h, d)[:, :t]  # [B, T, H, D]
+    lse = jnp.moveaxis(lse_c, 0, 2).reshape(b, h, n * query_chunk)[:, :, :t]  # [B, H, T]
+    return out, lse, (colsum if return_colsum else None)
+
+
+def biased_attention(q, k, v, bias, *, scale=None, q_mask=None, return_colsum=True,
+                     impl: AttentionImpl = AttentionImpl.AUTO, block_sizes: BlockSizes | None = None,
+                     query_chunk: int | None = DEFAULT_QUERY_CHUNK):
+    """Dispatching entry point: `(out, lse, colsum)`; see the module docstring.
+
+    `impl` picks the implementation (AUTO: Pallas on GPU, XLA elsewhere); `block_sizes` tunes the
+    Pallas kernel, `query_chunk` the XLA path. Inputs are validated before anything runs.
+    """
+    chosen = resolve_impl(impl)
+    if chosen is AttentionImpl.XLA:
+        return xla_biased_attention(q, k, v, bias, scale=scale, q_mask=q_mask,
+                                    return_colsum=return_colsum, query_chunk=query_chunk)
+    return pallas_biased_attention(q, k, v, bias, scale=scale, q_mask=q_mask,
+                                   return_colsum=return_colsum, block_sizes=block_sizes,
+                                   interpret=chosen is AttentionImpl.PALLAS_INTERPRET)

@@ -1,0 +1,75 @@
+"""Frame-slot caches for the `full` and `window` policies (and the camera cache of every policy).
+
+A cache of `slots` frame slots: `full` maps frame f to slot f; `window(n)` keeps frame 0 in slot 0 and frames
+f ≥ 1 in the ring slot 1 + (f − 1) mod n, so frame 0 plus the last n frames stay cached. Attention order is
+irrelevant (softmax is permutation invariant), so a ring needs no shifting.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+
+NEG_INF = -jnp.inf
+
+
+class KVSlots(NamedTuple):
+    """Aggregator global-attention cache: per layer, `slots * P` token slots."""
+
+    k: jnp.ndarray  # [L, B, C, H, D]  C = slots * P, keys after qk-norm and RoPE
+    v: jnp.ndarray  # [L, B, C, H, D]
+    bias: jnp.ndarray  # [L, B, H, C]  0 = cached token, -inf = empty slot
+
+
+class CameraSlots(NamedTuple):
+    """Camera-trunk cache. I = iterations (per_iteration) or 1 (shared: `per_frame` entries per frame)."""
+
+    k: jnp.ndarray  # [I, Lc, B, Cc, Hc, Dc]
+    v: jnp.ndarray
+    bias: jnp.ndarray  # [I, B, Cc]
+
+
+def frame_slot(frame_idx, window: int | None):
+    """Slot of frame index (int array). window=None means `full` (slot = frame index)."""
+    if window is None:
+        return frame_idx
+    return jnp.where(frame_idx == 0, 0, 1 + (frame_idx - 1) % window)
+
+
+def init_kv_slots(layers, batch, slots, tokens, heads, head_dim, dtype) -> KVSlots:
+    c = slots * tokens
+    z = jnp.zeros((layers, batch, c, heads, head_dim), dtype)
+    return KVSlots(z, z, jnp.full((layers, batch, heads, c), NEG_INF, jnp.float32))
+
+
+def init_camera_slots(iters, layers, batch, entries, heads, head_dim, dtype=jnp.float32) -> CameraSlots:
+    z = jnp.zeros((iters, layers, batch, entries, heads, head_dim), dtype)
+    return CameraSlots(z, z, jnp.full((iters, batch, entries), NEG_INF, jnp.float32))
+
+
+def write_frames(cache: KVSlots, k_new, v_new, slots, tokens: int) -> KVSlots:
+    """Write a chunk's tokens. k_new [L, B, T*P, H, D]; slots [T] int32 (distinct)."""
+    idx = (slots[:, None] * tokens + jnp.arange(tokens)[None, :]).reshape(-1)  # [T*P]
+    return KVSlots(cache.k.at[:, :, idx].set(k_new.astype(cache.k.dtype)),
+                   cache.v.at[:, :, idx].set(v_new.astype(cache.v.dtype)),
+                   cache.bias.at[:, :, :, idx].set(0.0))
+
+
+def write_camera(cache: CameraSlots, k_new, v_new, slots, shared: bool) -> CameraSlots:
+    """k_new [It, Lc, B, T, Hc, Dc]; per_iteration writes iteration i to cache i at the frame's slot; shared
+    writes all It entries of a frame to cache 0 at slot * It + i."""
+    if not shared:
+        return CameraSlots(cache.k.at[:, :, :, slots].set(k_new.astype(cache.k.dtype)),
+                           cache.v.at[:, :, :, slots].set(v_new.astype(cache.v.dtype)),
+                           cache.bias.at[:, :, slots].set(0.0))
+    it = k_new.shape[0]
+    idx = (slots[:, None] * it + jnp.arange(it)[None, :]).reshape(-1)  # [T*It], frame-major
+
+    def flat(x):  # [It, Lc, B, T, Hc, Dc] -> [Lc, B, T*It, Hc, Dc]
+        x = jnp.moveaxis(x, 0, 3)
+        return x.reshape(x.shape[:2] + (-1,) + x.shape[4:])
+
+    k0 = cache.k[0].at[:, :, idx].set(flat(k_new).astype(cache.k.dtype))
+    v0 = cache.v[0].at[:, :, idx].set(flat(v_new).astype(cache.v.dtype))
+    b0 = cache.bias[0].at[:, idx].set(0.0)
+    return CameraSlots(k0[None], v0[None], b0[None])

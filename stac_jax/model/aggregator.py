@@ -1,0 +1,82 @@
+"""Alternating frame / global attention over per-frame tokens (architecture.md §1.3–1.6).
+
+Global attention is frame-causal through the cache: the chunk's tokens attend to the cached keys (a
+`GlobalContext` per layer: keys after qk-norm and RoPE, values, and a per-key bias) and bidirectionally to each
+other. The caller owns the cache; this module only reads it and returns the chunk's own keys and values.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import flax.linen as nn
+import jax.numpy as jnp
+
+from stac_jax.config import ModelConfig
+from stac_jax.model.encoder import DinoEncoder, normalize_images
+from stac_jax.model.layers import F32, Block
+
+
+class GlobalContext(NamedTuple):
+    """What global layer l attends to besides the chunk itself."""
+
+    k: jnp.ndarray  # [L, B, C, H, D] cached keys (post qk-norm + RoPE)
+    v: jnp.ndarray  # [L, B, C, H, D]
+    bias: jnp.ndarray  # [L, B, H, C] 0 plain, log n merged, -inf empty
+
+
+class AggregatorOut(NamedTuple):
+    layers: list  # per aggregator layer: [B, S, P, 2C] (frame ‖ global block output)
+    k: jnp.ndarray  # [L, B, S*P, H, D] the chunk's keys, to be cached
+    v: jnp.ndarray  # [L, B, S*P, H, D]
+    colsum: jnp.ndarray | None  # [L, B, H, C + S*P] softmax column sums (when asked)
+
+
+def patch_positions(h: int, w: int, num_special: int):
+    """[P, 2] int32 (y, x) RoPE positions of one frame: 0 for special tokens, 1 + grid index for patches."""
+    ys, xs = jnp.meshgrid(jnp.arange(h), jnp.arange(w), indexing="ij")
+    grid = jnp.stack([ys.reshape(-1), xs.reshape(-1)], axis=-1) + 1
+    return jnp.concatenate([jnp.zeros((num_special, 2), jnp.int32), grid.astype(jnp.int32)], axis=0)
+
+
+class Aggregator(nn.Module):
+    cfg: ModelConfig
+    dtype: jnp.dtype = F32
+
+    @nn.compact
+    def __call__(self, images, is_first, context: GlobalContext, need_colsum: bool = False) -> AggregatorOut:
+        """images [B, S, H, W, 3] in [0, 1]; is_first [B, S] bool: frame uses the first-frame token slot."""
+        cfg = self.cfg
+        b, s, hh, ww, _ = images.shape
+        h, w = hh // cfg.patch_size, ww // cfg.patch_size
+        c = cfg.embed_dim
+        r = cfg.num_register_tokens
+        camera_token = self.param("camera_token", nn.initializers.normal(1e-6), (1, 2, 1, c), F32)
+        register_token = self.param("register_token", nn.initializers.normal(1e-6), (1, 2, r, c), F32)
+
+        x = normalize_images(images).reshape(b * s, hh, ww, 3)
+        patches = DinoEncoder(c, cfg.enc_depth, cfg.enc_heads, r, cfg.img_size, cfg.patch_size, cfg.mlp_ratio,
+                              self.dtype, name="patch_embed")(x)  # [B*S, h*w, C]
+        first = is_first.reshape(b * s, 1, 1)
+        cam = jnp.where(first, camera_token[0, 0][None], camera_token[0, 1][None])  # [B*S, 1, C]
+        reg = jnp.where(first, register_token[0, 0][None], register_token[0, 1][None])  # [B*S, r, C]
+        tokens = jnp.concatenate([cam, reg, patches.astype(F32)], axis=1)  # [B*S, P, C]
+        p = tokens.shape[1]
+        pos = patch_positions(h, w, cfg.patch_start_idx)  # [P, 2]
+        pos_global = jnp.tile(pos, (s, 1))  # [S*P, 2]: no temporal position
+
+        layers, ks, vs, colsums = [], [], [], []
+        for i in range(cfg.depth):
+            tokens, _, _ = Block(c, cfg.num_heads, cfg.mlp_ratio, 1e-5, True, cfg.rope_freq, self.dtype,
+                                 name=f"frame_blocks_{i}")(tokens, pos)
+            frame_out = tokens.reshape(b, s, p, c)
+            g = tokens.reshape(b, s * p, c)
+            ctx = (context.k[i], context.v[i], context.bias[i])
+            g, (k, v), colsum = Block(c, cfg.num_heads, cfg.mlp_ratio, 1e-5, True, cfg.rope_freq, self.dtype,
+                                      name=f"global_blocks_{i}")(g, pos_global, ctx, need_colsum)
+            ks.append(k)
+            vs.append(v)
+            colsums.append(colsum)
+            tokens = g.reshape(b * s, p, c)
+            layers.append(jnp.concatenate([frame_out, g.reshape(b, s, p, c)], axis=-1))
+        colsum = jnp.stack(colsums) if need_colsum else None
+        return AggregatorOut(layers, jnp.stack(ks), jnp.stack(vs), colsum)

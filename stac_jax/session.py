@@ -1,0 +1,160 @@
+"""Push-style streaming `Session` and the lazy `stream()` generator over it.
+
+A session owns the cache pytree and one jitted step per chunk length. `push(frame)` buffers frames until a chunk
+is full, runs the step, and returns the finished frames' results (numpy, on the host); `flush()` runs a partial
+last chunk (which compiles a step for that shorter length once).
+"""
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Iterable, Iterator
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from stac_jax.checkpoint import Model
+from stac_jax.config import CacheConfig, CameraCacheMode, as_enum
+from stac_jax.io import preprocess_frame
+from stac_jax.step import StreamShape, make_policy, make_step
+
+DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
+
+
+@dataclasses.dataclass
+class FrameResult:
+    """Predictions for one frame (numpy arrays on the host)."""
+
+    index: int
+    depth: np.ndarray  # [H, W]
+    depth_conf: np.ndarray  # [H, W]
+    world_points: np.ndarray  # [H, W, 3] in the first camera's frame
+    world_points_conf: np.ndarray  # [H, W]
+    pose_enc: np.ndarray  # [9] absT_quaR_FoV
+    extrinsic: np.ndarray  # [3, 4] world-to-camera (OpenCV)
+    intrinsic: np.ndarray  # [3, 3]
+    image: np.ndarray  # [H, W, 3] float32 in [0, 1], the frame as the model saw it
+    stats: dict
+
+
+def _check_frame(frame) -> np.ndarray:
+    arr = np.asarray(frame)
+    if arr.ndim != 3:
+        raise ValueError(f"a frame must be [H, W, 3]; got an array of rank {arr.ndim} with shape {arr.shape}")
+    if arr.shape[-1] != 3:
+        raise ValueError(f"a frame must have 3 channels (RGB) in the last axis; got shape {arr.shape}")
+    if arr.dtype != np.uint8 and not np.issubdtype(arr.dtype, np.floating):
+        raise TypeError(f"frame dtype {arr.dtype} not supported: use uint8 or float in [0, 1]")
+    if np.issubdtype(arr.dtype, np.floating):
+        if not np.all(np.isfinite(arr)):
+            raise ValueError("frame contains NaN or inf")
+        if arr.min() < 0.0 or arr.max() > 1.0:
+            raise ValueError(f"float frames must be in [0, 1]; got range [{arr.min():.3g}, {arr.max():.3g}]")
+    return arr
+
+
+class Session:
+    """Streaming reconstruction of one video (batch 1) with a fixed-capacity cache."""
+
+    def __init__(self, model: Model, cache: CacheConfig | None = None, chunk_size: int = 1,
+                 camera_cache: str | CameraCacheMode = "per_iteration", dtype: str = "float32",
+                 preprocess_mode: str = "crop"):
+        if not isinstance(model, Model):
+            raise TypeError("model must be a stac_jax.Model (use stac_jax.load)")
+        if dtype not in DTYPES:
+            raise ValueError(f"dtype must be one of {sorted(DTYPES)}, got {dtype!r}")
+        if int(chunk_size) < 1:
+            raise ValueError("chunk_size must be >= 1")
+        self.model = model
+        self.cache_config = cache if cache is not None else CacheConfig.full()
+        self.chunk_size = int(chunk_size)
+        self.camera_mode = as_enum(CameraCacheMode, camera_cache)
+        self.dtype = DTYPES[dtype]
+        self.preprocess_mode = preprocess_mode
+        self.policy = make_policy(model.config, self.cache_config, self.camera_mode, self.dtype)
+        self.policy.check_chunk(self.chunk_size)
+        self.traces = 0  # how many times a step was traced (= compiled)
+        self._steps: dict[int, object] = {}
+        self._pending: list[np.ndarray] = []
+        self._hw: tuple[int, int] | None = None
+        self._cache = None
+        self._next_index = 0
+        self._params = jax.tree.map(lambda x: jnp.asarray(x), model.params)
+
+    # -- public ----------------------------------------------------------------------------------------------
+    def push(self, frame) -> list[FrameResult]:
+        """Add one [H, W, 3] frame; returns the results completed by it (a whole chunk, or nothing)."""
+        img = preprocess_frame(_check_frame(frame), self.preprocess_mode)
+        if self._hw is None:
+            self._hw = img.shape[:2]
+        elif img.shape[:2] != self._hw:
+            raise ValueError(f"frame size changed mid-stream: {img.shape[:2]} after {self._hw} "
+                             "(start a new Session for a new size)")
+        self._pending.append(img)
+        if len(self._pending) == self.chunk_size:
+            return self._run()
+        return []
+
+    def flush(self) -> list[FrameResult]:
+        """Run the buffered frames of a partial last chunk."""
+        return self._run() if self._pending else []
+
+    @property
+    def frames_seen(self) -> int:
+        return self._next_index
+
+    @property
+    def cache(self):
+        """The current cache pytree (read-only use)."""
+        return self._cache
+
+    # -- internals -------------------------------------------------------------------------------------------
+    def _count_trace(self):
+        self.traces += 1
+
+    def _step_for(self, t: int):
+        if t not in self._steps:
+            shape = StreamShape(1, t, *self._hw)
+            self._steps[t] = make_step(self.model.config, self.policy, shape, self.dtype, self.camera_mode,
+                                       on_trace=self._count_trace)
+        return self._steps[t]
+
+    def _run(self) -> list[FrameResult]:
+        frames = np.stack(self._pending)[None]  # [1, T, H, W, 3]
+        t = frames.shape[1]
+        cap = self.policy.capacity_frames()
+        if cap is not None and self._next_index + t > cap:
+            raise ValueError(f"the full cache holds {cap} frames and frame {self._next_index + t - 1} would exceed it; "
+                             "use CacheConfig.full(max_frames=...) with a larger capacity, or a window/stac cache")
+        if self._cache is None:
+            self._cache = self.policy.init(StreamShape(1, self.chunk_size, *self._hw))
+        step = self._step_for(t)
+        start = time.perf_counter()
+        out, self._cache = step(self._params, self._cache, jnp.asarray(frames))
+        out = jax.tree.map(np.asarray, out)  # blocks until the step is done
+        step_ms = (time.perf_counter() - start) * 1000.0
+        stats = {k: (v.item() if np.ndim(v) == 0 else v) for k, v in out.stats.items()}
+        stats.update(self.policy.memory_stats(self._cache, stats))
+        stats["step_ms"] = step_ms
+        stats["frames_in_step"] = t
+        results = []
+        for j in range(t):
+            results.append(FrameResult(
+                index=self._next_index + j, depth=out.depth[0, j], depth_conf=out.depth_conf[0, j],
+                world_points=out.world_points[0, j], world_points_conf=out.world_points_conf[0, j],
+                pose_enc=out.pose_enc[0, j], extrinsic=out.extrinsic[0, j], intrinsic=out.intrinsic[0, j],
+                image=self._pending[j], stats=dict(stats)))
+        self._next_index += t
+        self._pending = []
+        return results
+
+
+def stream(frames: Iterable, model: Model, cache: CacheConfig | None = None, chunk_size: int = 1,
+           camera_cache: str | CameraCacheMode = "per_iteration", dtype: str = "float32",
+           preprocess_mode: str = "crop") -> Iterator[FrameResult]:
+    """Lazily stream an iterable of [H, W, 3] frames through a `Session`, yielding one `FrameResult` per frame."""
+    session = Session(model, cache, chunk_size, camera_cache, dtype, preprocess_mode)
+    for frame in frames:
+        yield from session.push(frame)
+    yield from session.flush()
