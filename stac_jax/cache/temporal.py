@@ -1,0 +1,145 @@
+"""Working temporal token cache: decayed importance scores and anchor selection (paper §3.1).
+
+Shape letters: `L` layers, `H` heads, `M` candidate tokens, `k` anchors kept.
+
+The caller (the streaming step) owns the window ring buffer; this module holds the two rules
+that act on scores: the exponential decay s_t = gamma * s_{t-1} + sum_j alpha_t^{j,i}
+(eq. scores) and the per-(layer, head) Top-K over the candidates I(M_anchor u m_{t-s}).
+"""
+from __future__ import annotations
+
+import enum
+import math
+from collections import Counter
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+# Number of times each jitted core was traced (a Python side effect at trace time).
+TRACE_COUNTS: Counter = Counter()
+
+
+class SelectionMode(enum.Enum):
+    """How anchors are chosen among the candidates."""
+
+    TOP_K = "top_k"    # highest decayed score (the paper)
+    RANDOM = "random"  # uniformly random among valid candidates (the "random selection" ablation)
+
+
+def _check(name: str, x, ndim: int, kind: str) -> None:
+    if not hasattr(x, "shape") or not hasattr(x, "dtype"):
+        raise TypeError(f"{name} must be an array, got {type(x).__name__}")
+    if len(x.shape) != ndim:
+        raise ValueError(f"{name} must have rank {ndim}, got shape {tuple(x.shape)}")
+    ok = jnp.issubdtype(x.dtype, jnp.floating) if kind == "float" else x.dtype == jnp.bool_
+    if not ok:
+        raise TypeError(f"{name} must have a {kind} dtype, got {x.dtype}")
+
+
+def decay_scores(scores: jax.Array, colsum: jax.Array, gamma) -> jax.Array:
+    """Decayed importance scores: `gamma * scores + colsum`.
+
+    Args:
+      scores: [L, H, M] float32 previous scores (pass 0 for tokens new in this step, so they start
+        at their own column sum).
+      colsum: [L, H, M] float32 attention column sums of this step (sum over queries).
+      gamma: decay factor in [0, 1] (a Python number is checked; an array is traced).
+
+    Returns:
+      [L, H, M] float32.
+    """
+    _check("scores", scores, 3, "float")
+    _check("colsum", colsum, 3, "float")
+    if scores.shape != colsum.shape:
+        raise ValueError(f"scores {tuple(scores.shape)} and colsum {tuple(colsum.shape)} differ")
+    if isinstance(gamma, (int, float, np.number)) and not (
+        math.isfinite(gamma) and 0.0 <= gamma <= 1.0
+    ):
+        raise ValueError(f"gamma must be in [0, 1], got {gamma}")
+    gamma = jnp.asarray(gamma, jnp.float32)
+    return gamma * scores.astype(jnp.float32) + colsum.astype(jnp.float32)
+
+
+def _is_prng_key(rng) -> bool:
+    if not hasattr(rng, "dtype") or not hasattr(rng, "shape"):
+        return False
+    if jnp.issubdtype(rng.dtype, jax.dtypes.prng_key):
+        return rng.shape == ()
+    return rng.dtype == jnp.uint32 and len(rng.shape) == 1  # raw key, e.g. PRNGKey(0)
+
+
+def _select_anchors_impl(scores, valid, rng, k: int, mode: SelectionMode):
+    TRACE_COUNTS["select_anchors"] += 1
+    L, H, M = scores.shape
+    if mode is SelectionMode.TOP_K:
+        s = scores.astype(jnp.float32)
+        s = jnp.where(jnp.isnan(s), -jnp.inf, s)
+        s = jnp.where(s == 0.0, 0.0, s)  # -0.0 ties with 0.0
+        rank_key = -s  # ascending sort = descending score
+    else:
+        rank_key = jax.random.bits(rng, (L, H, M), jnp.uint32)
+    invalid = (~valid).astype(jnp.int32)
+    iota = jnp.broadcast_to(jnp.arange(M, dtype=jnp.int32), (L, H, M))
+    # Valid first, then by rank key, then by candidate index.
+    _, _, order = jax.lax.sort((invalid, rank_key, iota), dimension=2, num_keys=3)  # [L, H, M]
+    keep_idx = order[..., :k]
+    keep_valid = jnp.take_along_axis(valid, keep_idx, axis=2)
+    # Evicted candidates: valid ones first, each group by ascending candidate index.
+    ev = order[..., k:]
+    ev_valid = jnp.take_along_axis(valid, ev, axis=2)
+    _, evict_idx = jax.lax.sort(((~ev_valid).astype(jnp.int32), ev), dimension=2, num_keys=2)
+    evict_valid = jnp.take_along_axis(valid, evict_idx, axis=2)
+    return keep_idx, keep_valid, evict_idx, evict_valid
+
+
+_select_anchors_jit = jax.jit(_select_anchors_impl, static_argnames=("k", "mode"))
+
+
+def select_anchors(
+    scores: jax.Array,
+    valid: jax.Array,
+    k: int,
+    *,
+    mode: SelectionMode = SelectionMode.TOP_K,
+    rng: jax.Array | None = None,
+) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """Keeps k anchors per (layer, head) among the candidates; the rest are evicted.
+
+    Args:
+      scores: [L, H, M] float decayed scores of the candidates (old anchors + tokens leaving the
+        window). NaN ranks as -inf.
+      valid: [L, H, M] bool, which candidates exist.
+      k: anchors to keep (static Python int, 0 <= k <= M).
+      mode: TOP_K (highest score, ties -> lower candidate index) or RANDOM (a uniformly random
+        k-subset of the valid candidates, drawn with `rng`).
+      rng: a JAX PRNG key (typed key or uint32[2]); required for RANDOM, ignored by TOP_K.
+
+    Returns:
+      keep_idx [L, H, k] int32 candidate indices, best first (TOP_K) / in random order (RANDOM);
+      keep_valid [L, H, k] bool, False only where fewer than k candidates are valid (invalid
+        candidates are never kept while a valid one is left);
+      evict_idx [L, H, M-k] int32, valid evictions first, each part in ascending index order (so
+        evicted tokens reach `merge_tokens` in arrival order);
+      evict_valid [L, H, M-k] bool.
+      Every candidate index appears exactly once in keep_idx u evict_idx.
+    """
+    _check("scores", scores, 3, "float")
+    _check("valid", valid, 3, "bool")
+    if tuple(valid.shape) != tuple(scores.shape):
+        raise ValueError(f"valid {tuple(valid.shape)} must match scores {tuple(scores.shape)}")
+    M = scores.shape[2]
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)):
+        raise TypeError(f"k must be a Python int, got {type(k).__name__}")
+    if not 0 <= k <= M:
+        raise ValueError(f"k must be in [0, M={M}], got {k}")
+    if not isinstance(mode, SelectionMode):
+        raise TypeError(f"mode must be a SelectionMode, got {mode!r}")
+    if mode is SelectionMode.RANDOM:
+        if rng is None:
+            raise ValueError("mode=RANDOM needs rng (a jax PRNG key)")
+        if not _is_prng_key(rng):
+            raise TypeError(f"rng must be a jax PRNG key, got {getattr(rng, 'dtype', type(rng))}")
+    else:
+        rng = None  # unused by TOP_K
+    return _select_anchors_jit(scores, valid, rng, k=int(k), mode=mode)

@@ -1,0 +1,677 @@
+"""Long-term spatial token cache: Morton codes, the voxel table, and online token merging.
+
+Implements the "Long-term Spatial Token Caching" of STAC (paper §3.2 and Supplementary B,
+Algorithm 1) for ONE stream, all global-attention layers and heads at once.
+
+Shape letters: `L` layers, `H` heads, `V` voxel slots, `G` merged representatives per voxel,
+`E` buffered evicted tokens per voxel, `D` head dim, `N` tokens of one call.
+
+Design, all fixed-shape and jittable:
+
+* Voxels. `ijk = floor(xyz / voxel_size)`, each coordinate in [-512, 511] (10 bits signed),
+  packed into a 30-bit Morton code (bits of i+512, j+512, k+512 interleaved, x in bit 0).
+  Points that are invalid, non-finite or outside that range have no voxel.
+* Table. A map from code to one of V slots: `codes [V]` sorted ascending with an int32-max
+  sentinel for empty entries and a parallel `slot_of [V]`; lookup is `jnp.searchsorted`.
+  New codes of a call take the next free slots in order of their first appearance in the call
+  (lowest token index first). When the table is full, tokens whose voxel is not yet in the
+  table get slot -1 (dropped, not merged) and are counted in `dropped`; existing voxels keep
+  working. Slots are never freed.
+* Merging. Per (layer, head, voxel) the dual cache of Algorithm 1: `G` merged representatives
+  with cumulative weight `Z` and token count `n`, and a buffer `E` of evicted tokens that have
+  not been merged. Tokens of one call are processed in index order within each voxel; voxels
+  are independent, so a `lax.while_loop` over the within-voxel rank r processes the r-th token
+  of every voxel in parallel (see `merge_tokens`).
+
+Counting rule for `dropped`: it counts tokens, once each, at `assign_slots` time (one voxel
+assignment serves every layer and head): tokens refused because the table was full, plus, when
+the caller passes `valid`, valid tokens without a voxel. `merge_tokens` skips slot -1 entries
+without counting them again (it cannot tell padding from dropped tokens).
+"""
+from __future__ import annotations
+
+import enum
+import math
+from collections import Counter
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+# Number of times each jitted core was traced (a Python side effect at trace time); the tests
+# use it to check that repeated calls with the same shapes compile once.
+TRACE_COUNTS: Counter = Counter()
+
+MORTON_BITS = 10                      # bits per coordinate
+COORD_MIN = -(1 << (MORTON_BITS - 1))  # -512
+COORD_MAX = (1 << (MORTON_BITS - 1)) - 1  # 511
+CODE_LIMIT = 1 << (3 * MORTON_BITS)   # codes lie in [0, 2**30)
+EMPTY_CODE = np.iinfo(np.int32).max   # sentinel of an empty table entry
+NO_VOXEL = -1                         # code / slot of a token without a voxel
+COS_EPS = 1e-6                        # norms are clamped to this in cosine similarities
+
+
+class MergeWeighting(enum.Enum):
+    """Weights of merging, aggregation and re-merging."""
+
+    COSINE_EXP = "cosine_exp"  # w = exp(cos_k), as in the paper (following D2O)
+    UNIFORM = "uniform"        # every token weighs 1 (w = omega = 1, w_hat = Z_l): the "uniform merging" ablation
+
+
+class VoxelStore(NamedTuple):
+    """Spatial cache of one stream (no batch axis)."""
+
+    codes: jax.Array     # [V] int32 sorted Morton codes, EMPTY_CODE for empty entries
+    slot_of: jax.Array   # [V] int32 slot id of codes[i] (-1 for empty entries)
+    slot_ijk: jax.Array  # [V, 3] int32 integer voxel coords of each slot
+    n_used: jax.Array    # [] int32 slots in use
+    g_k: jax.Array       # [L, H, V, G, D] cache dtype, merged representatives (keys)
+    g_v: jax.Array       # [L, H, V, G, D] cache dtype, merged representatives (values)
+    g_z: jax.Array       # [L, H, V, G] f32 cumulative weight Z
+    g_n: jax.Array       # [L, H, V, G] f32 token count n (for the log n bias)
+    g_score: jax.Array   # [L, H, V, G] f32 pivot score (max over everything merged in)
+    g_valid: jax.Array   # [L, H, V, G] bool
+    e_k: jax.Array       # [L, H, V, E, D] cache dtype, buffered evicted tokens (keys)
+    e_v: jax.Array       # [L, H, V, E, D] cache dtype, buffered evicted tokens (values)
+    e_score: jax.Array   # [L, H, V, E] f32
+    e_valid: jax.Array   # [L, H, V, E] bool, always a prefix (the buffer fills in order)
+    dropped: jax.Array   # [] int32 tokens dropped so far (table full / no voxel), see module doc
+
+
+def _check_pos_int(name: str, value, minimum: int = 1) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise TypeError(f"{name} must be a Python int, got {type(value).__name__}")
+    if value < minimum:
+        raise ValueError(f"{name} must be >= {minimum}, got {value}")
+    return int(value)
+
+
+def _check_array(name: str, x, shape: tuple, kind: str) -> None:
+    """Checks rank/shape (None = any size) and dtype kind ('int', 'float', 'bool')."""
+    if not hasattr(x, "shape") or not hasattr(x, "dtype"):
+        raise TypeError(f"{name} must be an array, got {type(x).__name__}")
+    if len(x.shape) != len(shape) or any(
+        want is not None and got != want for got, want in zip(x.shape, shape)
+    ):
+        want_s = "[" + ", ".join("?" if w is None else str(w) for w in shape) + "]"
+        raise ValueError(f"{name} must have shape {want_s}, got {tuple(x.shape)}")
+    ok = {
+        "int": jnp.issubdtype(x.dtype, jnp.integer),
+        "float": jnp.issubdtype(x.dtype, jnp.floating),
+        "bool": x.dtype == jnp.bool_,
+    }[kind]
+    if not ok:
+        raise TypeError(f"{name} must have a {kind} dtype, got {x.dtype}")
+
+
+# ----------------------------------------------------------------------------------------------
+# Morton codes and voxelization
+# ----------------------------------------------------------------------------------------------
+
+
+def _spread_bits(x: jax.Array) -> jax.Array:
+    """uint32 with 10 low bits -> the same bits at positions 0, 3, 6, ..., 27."""
+    x = x & 0x3FF
+    x = (x | (x << 16)) & 0x030000FF
+    x = (x | (x << 8)) & 0x0300F00F
+    x = (x | (x << 4)) & 0x030C30C3
+    x = (x | (x << 2)) & 0x09249249
+    return x
+
+
+def _compact_bits(x: jax.Array) -> jax.Array:
+    """Inverse of `_spread_bits`: bits 0, 3, 6, ..., 27 -> the 10 low bits."""
+    x = x & 0x09249249
+    x = (x | (x >> 2)) & 0x030C30C3
+    x = (x | (x >> 4)) & 0x0300F00F
+    x = (x | (x >> 8)) & 0x030000FF
+    x = (x | (x >> 16)) & 0x3FF
+    return x
+
+
+def _in_range(ijk: jax.Array) -> jax.Array:
+    """[..., 3] int -> [...] bool: every coordinate in [-512, 511]."""
+    return jnp.all((ijk >= COORD_MIN) & (ijk <= COORD_MAX), axis=-1)
+
+
+def _encode(ijk: jax.Array) -> jax.Array:
+    """[..., 3] int32 -> [...] int32 Morton code, NO_VOXEL where a coordinate is out of range."""
+    u = (ijk.astype(jnp.int32) - COORD_MIN).astype(jnp.uint32)  # [..., 3] in [0, 1024)
+    code = (
+        _spread_bits(u[..., 0])
+        | (_spread_bits(u[..., 1]) << 1)
+        | (_spread_bits(u[..., 2]) << 2)
+    )
+    return jnp.where(_in_range(ijk), code.astype(jnp.int32), NO_VOXEL)
+
+
+def _decode(code: jax.Array) -> jax.Array:
+    """[...] int32 code in [0, 2**30) -> [..., 3] int32 voxel coords."""
+    u = code.astype(jnp.uint32)
+    ijk = jnp.stack(
+        [_compact_bits(u), _compact_bits(u >> 1), _compact_bits(u >> 2)], axis=-1
+    )
+    return ijk.astype(jnp.int32) + COORD_MIN
+
+
+_encode_jit = jax.jit(_encode)
+_decode_jit = jax.jit(_decode)
+
+
+def morton_encode(ijk: jax.Array) -> jax.Array:
+    """Integer voxel coords [N, 3] int32 -> Morton codes [N] int32.
+
+    Bits of (i+512, j+512, k+512) are interleaved, x in bit 0, y in bit 1, z in bit 2. Rows with a
+    coordinate outside [-512, 511] get NO_VOXEL (-1) instead of a wrapped code.
+    """
+    _check_array("ijk", ijk, (None, 3), "int")
+    return _encode_jit(ijk)
+
+
+def morton_decode(code: jax.Array) -> jax.Array:
+    """Morton codes [N] int32 in [0, 2**30) -> integer voxel coords [N, 3] int32."""
+    _check_array("code", code, (None,), "int")
+    return _decode_jit(code)
+
+
+@jax.jit
+def _voxelize(xyz, valid, voxel_size):
+    TRACE_COUNTS["voxelize"] += 1
+    f = jnp.floor(xyz.astype(jnp.float32) / voxel_size)  # [N, 3]
+    ok = valid & jnp.all(
+        jnp.isfinite(f) & (f >= COORD_MIN) & (f <= COORD_MAX), axis=-1
+    )  # [N]
+    ijk = jnp.where(ok[:, None], f, 0.0).astype(jnp.int32)  # [N, 3]
+    code = jnp.where(ok, _encode(ijk), NO_VOXEL)
+    return ijk, code, ok
+
+
+def voxelize(xyz: jax.Array, valid: jax.Array, voxel_size) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Assigns points to voxels.
+
+    Args:
+      xyz: [N, 3] float world points (the model's pointmap units).
+      valid: [N] bool, points to voxelize (e.g. confident, non-special tokens).
+      voxel_size: edge length of a voxel (> 0; a Python number is checked).
+
+    Returns:
+      ijk [N, 3] int32 (0 where no voxel), code [N] int32 (NO_VOXEL = -1 where no voxel),
+      has_voxel [N] bool = valid & finite & every coordinate of floor(xyz / voxel_size) in
+      [-512, 511]. `count_no_voxel(valid, has_voxel)` counts the valid points left out.
+    """
+    _check_array("xyz", xyz, (None, 3), "float")
+    _check_array("valid", valid, (xyz.shape[0],), "bool")
+    if isinstance(voxel_size, (int, float, np.number)) and not (
+        math.isfinite(voxel_size) and voxel_size > 0
+    ):
+        raise ValueError(f"voxel_size must be finite and > 0, got {voxel_size}")
+    return _voxelize(xyz, valid, jnp.asarray(voxel_size, jnp.float32))
+
+
+def count_no_voxel(valid: jax.Array, has_voxel: jax.Array) -> jax.Array:
+    """[] int32: valid points that got no voxel (non-finite or outside the 10-bit range)."""
+    return jnp.sum(valid & ~has_voxel, dtype=jnp.int32)
+
+
+# ----------------------------------------------------------------------------------------------
+# The store and its table
+# ----------------------------------------------------------------------------------------------
+
+
+def init_voxel_store(L: int, H: int, V: int, G: int, E: int, D: int, dtype=jnp.float16) -> VoxelStore:
+    """An empty store: V voxel slots, each with G representatives and an E-token buffer per (L, H).
+
+    G must be >= 2 (re-merging folds one representative into another one) and E >= 1.
+    """
+    L = _check_pos_int("L", L)
+    H = _check_pos_int("H", H)
+    V = _check_pos_int("V", V)
+    G = _check_pos_int("G", G, minimum=2)
+    E = _check_pos_int("E", E)
+    D = _check_pos_int("D", D)
+    dtype = jnp.dtype(dtype)
+    if not jnp.issubdtype(dtype, jnp.floating):
+        raise TypeError(f"dtype must be a floating dtype, got {dtype}")
+    f32 = jnp.float32
+    return VoxelStore(
+        codes=jnp.full((V,), EMPTY_CODE, jnp.int32),
+        slot_of=jnp.full((V,), NO_VOXEL, jnp.int32),
+        slot_ijk=jnp.zeros((V, 3), jnp.int32),
+        n_used=jnp.zeros((), jnp.int32),
+        g_k=jnp.zeros((L, H, V, G, D), dtype),
+        g_v=jnp.zeros((L, H, V, G, D), dtype),
+        g_z=jnp.zeros((L, H, V, G), f32),
+        g_n=jnp.zeros((L, H, V, G), f32),
+        g_score=jnp.zeros((L, H, V, G), f32),
+        g_valid=jnp.zeros((L, H, V, G), jnp.bool_),
+        e_k=jnp.zeros((L, H, V, E, D), dtype),
+        e_v=jnp.zeros((L, H, V, E, D), dtype),
+        e_score=jnp.zeros((L, H, V, E), f32),
+        e_valid=jnp.zeros((L, H, V, E), jnp.bool_),
+        dropped=jnp.zeros((), jnp.int32),
+    )
+
+
+def store_dims(store: VoxelStore) -> tuple[int, int, int, int, int, int]:
+    """(L, H, V, G, E, D) of a store, read from its shapes."""
+    L, H, V, G, D = store.g_k.shape
+    E = store.e_k.shape[3]
+    return L, H, V, G, E, D
+
+
+def check_store(store: VoxelStore) -> None:
+    """Raises if `store` is not a consistent VoxelStore."""
+    if not isinstance(store, VoxelStore):
+        raise TypeError(f"store must be a VoxelStore, got {type(store).__name__}")
+    if len(store.g_k.shape) != 5 or len(store.e_k.shape) != 5:
+        raise ValueError("store.g_k / store.e_k must be [L, H, V, G|E, D]")
+    L, H, V, G, E, D = store_dims(store)
+    want = {
+        "codes": ((V,), "int"), "slot_of": ((V,), "int"), "slot_ijk": ((V, 3), "int"),
+        "n_used": ((), "int"), "g_v": ((L, H, V, G, D), "float"),
+        "g_z": ((L, H, V, G), "float"), "g_n": ((L, H, V, G), "float"),
+        "g_score": ((L, H, V, G), "float"), "g_valid": ((L, H, V, G), "bool"),
+        "e_k": ((L, H, V, E, D), "float"), "e_v": ((L, H, V, E, D), "float"),
+        "e_score": ((L, H, V, E), "float"), "e_valid": ((L, H, V, E), "bool"),
+        "dropped": ((), "int"),
+    }
+    for name, (shape, kind) in want.items():
+        _check_array(f"store.{name}", getattr(store, name), shape, kind)
+    if G < 2:
+        raise ValueError(f"store G (representatives per voxel) must be >= 2, got {G}")
+
+
+def lookup_slots(store: VoxelStore, code: jax.Array) -> jax.Array:
+    """[...] int32 codes -> [...] int32 slots of those already in the table, -1 otherwise."""
+    V = store.codes.shape[0]
+    q = jnp.where((code >= 0) & (code < CODE_LIMIT), code, EMPTY_CODE).astype(jnp.int32)
+    pos = jnp.clip(jnp.searchsorted(store.codes, q), 0, V - 1)
+    found = (store.codes[pos] == q) & (q != EMPTY_CODE)
+    return jnp.where(found, store.slot_of[pos], NO_VOXEL)
+
+
+@jax.jit
+def _assign_slots(store: VoxelStore, code, has_voxel, valid):
+    TRACE_COUNTS["assign_slots"] += 1
+    V = store.codes.shape[0]
+    N = code.shape[0]
+    has = has_voxel & (code >= 0) & (code < CODE_LIMIT)  # [N]
+    known = jnp.where(has, lookup_slots(store, code), NO_VOXEL)  # [N]
+    is_new = has & (known < 0)
+
+    # Sort the new tokens by (code, index): each run of equal codes is one new voxel, and its
+    # first element is the token where that voxel first appears in this call.
+    idx = jnp.arange(N, dtype=jnp.int32)
+    key = jnp.where(is_new, code, EMPTY_CODE).astype(jnp.int32)
+    s_code, s_idx = jax.lax.sort((key, idx), num_keys=2)  # [N], [N]
+    prev = jnp.concatenate([jnp.full((1,), EMPTY_CODE, jnp.int32), s_code[:-1]])
+    s_first = (s_code != EMPTY_CODE) & (s_code != prev)  # [N] run starts
+    # Token n is the first appearance of a new voxel -> mark; rank new voxels by that token.
+    first_mark = jnp.zeros((N,), jnp.int32).at[s_idx].set(s_first.astype(jnp.int32))
+    rank_at_token = jnp.cumsum(first_mark) - 1  # [N] rank if token n is a first appearance
+    # Each sorted position inherits the rank of its run's first token.
+    run_start = jax.lax.cummax(jnp.where(s_first, jnp.arange(N, dtype=jnp.int32), -1))
+    run_rank = rank_at_token[s_idx[jnp.maximum(run_start, 0)]]  # [N] sorted order
+    free = V - store.n_used
+    accepted = (s_code != EMPTY_CODE) & (run_rank < free)  # [N] sorted order
+    new_slot_sorted = jnp.where(accepted, store.n_used + run_rank, NO_VOXEL)
+    new_slot = jnp.full((N,), NO_VOXEL, jnp.int32).at[s_idx].set(new_slot_sorted)  # [N]
+    slot = jnp.where(known >= 0, known, new_slot)  # [N]
+
+    # Insert the accepted new codes, one entry per new voxel, and re-sort the table.
+    ins = s_first & accepted  # [N] sorted order
+    ins_code = jnp.where(ins, s_code, EMPTY_CODE)
+    ins_slot = jnp.where(ins, new_slot_sorted, NO_VOXEL)
+    all_codes = jnp.concatenate([store.codes, ins_code])  # [V + N]
+    all_slots = jnp.concatenate([store.slot_of, ins_slot])
+    all_codes, all_slots = jax.lax.sort((all_codes, all_slots), num_keys=1)
+    slot_ijk = store.slot_ijk.at[jnp.where(ins, new_slot_sorted, V)].set(
+        _decode(s_code), mode="drop"
+    )
+    n_new = jnp.sum(ins, dtype=jnp.int32)
+    refused = jnp.sum(is_new & (slot < 0), dtype=jnp.int32)
+    no_voxel = jnp.sum(valid & ~has, dtype=jnp.int32)
+    store = store._replace(
+        codes=all_codes[:V],
+        slot_of=all_slots[:V],
+        slot_ijk=slot_ijk,
+        n_used=store.n_used + n_new,
+        dropped=store.dropped + refused + no_voxel,
+    )
+    return store, slot
+
+
+def assign_slots(
+    store: VoxelStore, code: jax.Array, has_voxel: jax.Array, *, valid: jax.Array | None = None
+) -> tuple[VoxelStore, jax.Array]:
+    """Looks up / inserts the voxels of N tokens.
+
+    Args:
+      store: the VoxelStore.
+      code: [N] int32 Morton codes (from `voxelize`).
+      has_voxel: [N] bool; entries without a voxel (or with a code outside [0, 2**30)) get -1.
+      valid: optional [N] bool; if given, valid tokens without a voxel are added to `dropped`.
+
+    Returns:
+      (store, slot [N] int32). The same code always gets the same slot. New voxels take the next
+      free slots in order of first appearance; when the table is full, tokens of voxels not in
+      the table get -1 and are added to `store.dropped`. Call once per token (it counts).
+    """
+    check_store(store)
+    _check_array("code", code, (None,), "int")
+    N = code.shape[0]
+    _check_array("has_voxel", has_voxel, (N,), "bool")
+    if valid is None:
+        valid = jnp.zeros((N,), jnp.bool_)
+    else:
+        _check_array("valid", valid, (N,), "bool")
+    return _assign_slots(store, code.astype(jnp.int32), has_voxel, valid)
+
+
+# ----------------------------------------------------------------------------------------------
+# Online token merging (Algorithm 1)
+# ----------------------------------------------------------------------------------------------
+
+
+def _cosine(a: jax.Array, b: jax.Array) -> jax.Array:
+    """Cosine similarity over the last axis, norms clamped to COS_EPS, clipped to [-1, 1]."""
+    na = jnp.maximum(jnp.sqrt(jnp.sum(a * a, axis=-1)), COS_EPS)
+    nb = jnp.maximum(jnp.sqrt(jnp.sum(b * b, axis=-1)), COS_EPS)
+    return jnp.clip(jnp.sum(a * b, axis=-1) / (na * nb), -1.0, 1.0)
+
+
+def _take(x: jax.Array, i: jax.Array) -> jax.Array:
+    """x [..., K, *rest], i [...] int -> x[..., i, *rest] (a one-hot select: cheap to compile)."""
+    K = x.shape[i.ndim]
+    hot = _at(i, K).reshape(i.shape + (K,) + (1,) * (x.ndim - i.ndim - 1))
+    return jnp.sum(jnp.where(hot, x, jnp.zeros((), x.dtype)), axis=i.ndim)
+
+
+def _first_argmax(x: jax.Array) -> jax.Array:
+    """[..., K] -> [...] int32 index of the first maximum (0 if all are -inf)."""
+    iota = jax.lax.broadcasted_iota(jnp.int32, x.shape, x.ndim - 1)
+    best = jnp.max(x, axis=-1, keepdims=True)
+    return jnp.min(jnp.where(x == best, iota, x.shape[-1]), axis=-1) % x.shape[-1]
+
+
+def _at(i: jax.Array, K: int) -> jax.Array:
+    """i [...] int -> [..., K] bool one-hot mask of position i."""
+    iota = jax.lax.broadcasted_iota(jnp.int32, i.shape + (K,), i.ndim)
+    return iota == i[..., None].astype(jnp.int32)
+
+
+def _weight(cos: jax.Array, weighting: MergeWeighting) -> jax.Array:
+    if weighting is MergeWeighting.UNIFORM:
+        return jnp.ones_like(cos)
+    return jnp.exp(cos)
+
+
+def _group_tokens(slot: jax.Array, V: int, n_groups: int):
+    """Groups the tokens of each (layer, head) by voxel slot.
+
+    slot [L, H, N] int32 (outside [0, V) = ignored) ->
+      s_idx [L, H, N] token indices sorted by (slot, index),
+      g_start [L, H, Ng] offset of each group in s_idx, g_count [L, H, Ng] tokens in it (0 for
+      unused groups), g_slot [L, H, Ng] its voxel slot (V for unused groups).
+    """
+    L, H, N = slot.shape
+    key = jnp.where((slot >= 0) & (slot < V), slot, V).astype(jnp.int32)
+    iota = jnp.broadcast_to(jnp.arange(N, dtype=jnp.int32), (L, H, N))
+    s_slot, s_idx = jax.lax.sort((key, iota), dimension=2, num_keys=2)  # [L, H, N]
+    in_voxel = s_slot < V
+    prev = jnp.concatenate([jnp.full((L, H, 1), -1, jnp.int32), s_slot[..., :-1]], axis=2)
+    is_start = in_voxel & (s_slot != prev)
+    gid = jnp.cumsum(is_start.astype(jnp.int32), axis=2) - 1  # [L, H, N]
+    li = jnp.arange(L)[:, None, None]
+    hi = jnp.arange(H)[None, :, None]
+    start_dst = jnp.where(is_start, gid, n_groups)
+    g_start = jnp.zeros((L, H, n_groups), jnp.int32).at[li, hi, start_dst].set(iota, mode="drop")
+    g_slot = jnp.full((L, H, n_groups), V, jnp.int32).at[li, hi, start_dst].set(s_slot, mode="drop")
+    g_count = jnp.zeros((L, H, n_groups), jnp.int32).at[
+        li, hi, jnp.where(in_voxel, gid, n_groups)
+    ].add(1, mode="drop")
+    return s_idx, g_start, g_count, g_slot
+
+
+def _merge_step(state: dict, km, vm, sm, active, lam, weighting: MergeWeighting) -> dict:
+    """Algorithm 1 for ONE incoming token per voxel, vectorized over voxels.
+
+    state: gathered voxel state, every leaf [..., G|E, (D)] float32 / bool ("..." = voxels).
+    km, vm [..., D] f32 incoming token; sm [...] its score; active [...] bool (a token is there).
+    """
+    Gk, Gv, Gz, Gn, Gs, Gval = (state[x] for x in ("g_k", "g_v", "g_z", "g_n", "g_score", "g_valid"))
+    Ek, Ev, Es, Eval = (state[x] for x in ("e_k", "e_v", "e_score", "e_valid"))
+    G = Gval.shape[-1]
+    E = Eval.shape[-1]
+    neg_inf = jnp.float32(-jnp.inf)
+
+    # 1) One-to-one merge into the most similar representative (cos >= lam).
+    cos_g = jnp.where(Gval, _cosine(km[..., None, :], Gk), neg_inf)  # [..., G]
+    p = _first_argmax(cos_g)  # first max -> lowest index on ties
+    cos_p = jnp.max(cos_g, axis=-1)
+    do_merge = active & jnp.any(Gval, axis=-1) & (cos_p >= lam)
+    w = _weight(cos_p, weighting)
+    at_p = _at(p, G) & do_merge[..., None]  # [..., G]
+    zp = _take(Gz, p)
+    merged_k = (zp[..., None] * _take(Gk, p) + w[..., None] * km) / (zp + w)[..., None]
+    merged_v = (zp[..., None] * _take(Gv, p) + w[..., None] * vm) / (zp + w)[..., None]
+    Gk = jnp.where(at_p[..., None], merged_k[..., None, :], Gk)
+    Gv = jnp.where(at_p[..., None], merged_v[..., None, :], Gv)
+    Gz = jnp.where(at_p, (zp + w)[..., None], Gz)
+    Gn = jnp.where(at_p, Gn + 1.0, Gn)
+    Gs = jnp.where(at_p, jnp.maximum(Gs, sm[..., None]), Gs)
+
+    # 2) Otherwise append to the buffer (a prefix, so the next row is its length).
+    append = active & ~do_merge
+    e_len = jnp.sum(Eval, axis=-1, dtype=jnp.int32)
+    at_e = _at(e_len, E) & append[..., None]  # [..., E]
+    Ek = jnp.where(at_e[..., None], km[..., None, :], Ek)
+    Ev = jnp.where(at_e[..., None], vm[..., None, :], Ev)
+    Es = jnp.where(at_e, sm[..., None], Es)
+    Eval = Eval | at_e
+
+    # 3) Full buffer -> aggregate it around its highest-scored pivot (first on ties).
+    do_agg = append & (e_len + 1 == E)
+    q = _first_argmax(jnp.where(Eval, Es, neg_inf))
+    om = jnp.where(Eval, _weight(_cosine(Ek, _take(Ek, q)[..., None, :]), weighting), 0.0)  # [..., E]
+    z_new = jnp.sum(om, axis=-1)
+    k_new = jnp.sum(om[..., None] * Ek, axis=-2) / z_new[..., None]
+    v_new = jnp.sum(om[..., None] * Ev, axis=-2) / z_new[..., None]
+    s_new = _take(Es, q)
+
+    # 4) Full G -> re-merge: fold the lowest-Z representative l into its most similar other one.
+    remerge = do_agg & (jnp.sum(Gval, axis=-1) == G)
+    l = _first_argmax(jnp.where(Gval, -Gz, neg_inf))
+    kl = _take(Gk, l)
+    cos_l = jnp.where(Gval & ~_at(l, G), _cosine(kl[..., None, :], Gk), neg_inf)
+    p2 = _first_argmax(cos_l)
+    cos_2 = jnp.max(cos_l, axis=-1)
+    zl = _take(Gz, l)
+    if weighting is MergeWeighting.UNIFORM:
+        w_hat = zl  # a representative of Z_l tokens counts Z_l times: a plain average over all its tokens
+    else:
+        w_hat = zl * jnp.exp(cos_2 - 1.0)  # e^-1 * Z_l * exp(cos)
+    at_p2 = _at(p2, G) & remerge[..., None]
+    z2 = _take(Gz, p2)
+    rem_k = (z2[..., None] * _take(Gk, p2) + w_hat[..., None] * kl) / (z2 + w_hat)[..., None]
+    rem_v = (z2[..., None] * _take(Gv, p2) + w_hat[..., None] * _take(Gv, l)) / (z2 + w_hat)[..., None]
+    Gk = jnp.where(at_p2[..., None], rem_k[..., None, :], Gk)
+    Gv = jnp.where(at_p2[..., None], rem_v[..., None, :], Gv)
+    Gz = jnp.where(at_p2, (z2 + w_hat)[..., None], Gz)
+    Gn = jnp.where(at_p2, Gn + _take(Gn, l)[..., None], Gn)
+    Gs = jnp.where(at_p2, jnp.maximum(Gs, _take(Gs, l)[..., None]), Gs)
+    Gval = Gval & ~(_at(l, G) & remerge[..., None])  # pop l
+
+    # 5) Insert the aggregate into the lowest free slot and clear the buffer.
+    slot_new = _first_argmax((~Gval).astype(jnp.int32))
+    at_new = _at(slot_new, G) & do_agg[..., None]
+    Gk = jnp.where(at_new[..., None], k_new[..., None, :], Gk)
+    Gv = jnp.where(at_new[..., None], v_new[..., None, :], Gv)
+    Gz = jnp.where(at_new, z_new[..., None], Gz)
+    Gn = jnp.where(at_new, jnp.float32(E), Gn)
+    Gs = jnp.where(at_new, s_new[..., None], Gs)
+    Gval = Gval | at_new
+    Eval = Eval & ~do_agg[..., None]
+    return dict(g_k=Gk, g_v=Gv, g_z=Gz, g_n=Gn, g_score=Gs, g_valid=Gval,
+                e_k=Ek, e_v=Ev, e_score=Es, e_valid=Eval)
+
+
+_MERGE_FIELDS = ("g_k", "g_v", "g_z", "g_n", "g_score", "g_valid", "e_k", "e_v", "e_score", "e_valid")
+_FLOAT_FIELDS = ("g_k", "g_v", "e_k", "e_v")
+
+
+def _merge_tokens_impl(
+    store: VoxelStore, slot, k, v, score, lam, weighting: MergeWeighting, group_block: int
+):
+    TRACE_COUNTS["merge_tokens"] += 1
+    L, H, V, G, E, D = store_dims(store)
+    N = slot.shape[2]
+    Ng = min(N, V)  # distinct voxels per (layer, head) in one call
+    s_idx, g_start, g_count, g_slot = _group_tokens(slot, V, Ng)
+    # Largest groups first, so each block of groups needs few rank iterations.
+    neg_count, g_start, g_slot = jax.lax.sort((-g_count, g_start, g_slot), dimension=2, num_keys=1)
+    g_count = -neg_count
+    Bg = min(group_block, Ng)
+    n_blocks = -(-Ng // Bg)
+    pad = n_blocks * Bg - Ng
+    g_start = jnp.pad(g_start, ((0, 0), (0, 0), (0, pad)))
+    g_count = jnp.pad(g_count, ((0, 0), (0, 0), (0, pad)))
+    g_slot = jnp.pad(g_slot, ((0, 0), (0, 0), (0, pad)), constant_values=V)
+    used_blocks = -(-jnp.max(jnp.sum(g_count > 0, axis=2)) // Bg)  # [] blocks holding a group
+
+    # Flat row ids: store rows (l, h, s) -> (l*H + h)*V + s, token rows (l, h, n) -> (l*H + h)*N + n.
+    lh = (jnp.arange(L, dtype=jnp.int32)[:, None, None] * H
+          + jnp.arange(H, dtype=jnp.int32)[None, :, None])  # [L, H, 1]
+    k32 = k.astype(jnp.float32).reshape(L * H * N, D)
+    v32 = v.astype(jnp.float32).reshape(L * H * N, D)
+    s32 = score.astype(jnp.float32).reshape(L * H * N)
+    lam = jnp.asarray(lam, jnp.float32)
+
+    def run_block(b, fields):
+        # The b-th block of Bg groups of every (layer, head): [L, H, Bg].
+        start = jax.lax.dynamic_slice_in_dim(g_start, b * Bg, Bg, axis=2)
+        count = jax.lax.dynamic_slice_in_dim(g_count, b * Bg, Bg, axis=2)
+        slot_b = jax.lax.dynamic_slice_in_dim(g_slot, b * Bg, Bg, axis=2)
+        row = lh * V + jnp.minimum(slot_b, V - 1)  # [L, H, Bg]
+
+        def body(carry):
+            r, fields = carry
+            active = r < count  # [L, H, Bg]
+            pos = jnp.minimum(start + r, N - 1)
+            tok = lh * N + jnp.take_along_axis(s_idx, pos, axis=2)  # [L, H, Bg] flat token rows
+            state = {name: x[row] for name, x in fields.items()}  # each [L, H, Bg, G|E, (D)]
+            state = {name: (x.astype(jnp.float32) if name in _FLOAT_FIELDS else x)
+                     for name, x in state.items()}
+            new = _merge_step(state, k32[tok], v32[tok], s32[tok], active, lam, weighting)
+            dst = jnp.where(active, row, L * H * V)  # inactive groups are dropped
+            fields = {name: x.at[dst].set(new[name].astype(x.dtype), mode="drop")
+                      for name, x in fields.items()}
+            return r + 1, fields
+
+        max_count = jnp.max(count)
+        _, fields = jax.lax.while_loop(
+            lambda carry: carry[0] < max_count, body, (jnp.zeros((), jnp.int32), fields)
+        )
+        return fields
+
+    fields = {}
+    for name in _MERGE_FIELDS:
+        x = getattr(store, name)
+        fields[name] = x.reshape((L * H * V,) + x.shape[3:])  # [L*H*V, G|E, (D)]
+    _, fields = jax.lax.while_loop(
+        lambda carry: carry[0] < used_blocks,
+        lambda carry: (carry[0] + 1, run_block(carry[0], carry[1])),
+        (jnp.zeros((), jnp.int32), fields),
+    )
+    return store._replace(**{
+        name: x.reshape(getattr(store, name).shape) for name, x in fields.items()
+    })
+
+
+_merge_tokens_jit = jax.jit(_merge_tokens_impl, static_argnames=("weighting", "group_block"))
+
+
+def merge_tokens(
+    store: VoxelStore,
+    slot: jax.Array,
+    k: jax.Array,
+    v: jax.Array,
+    score: jax.Array,
+    *,
+    lam=0.8,
+    weighting: MergeWeighting = MergeWeighting.COSINE_EXP,
+    group_block: int = 256,
+) -> VoxelStore:
+    """Merges evicted tokens into their voxels (Algorithm 1 of the paper, Supplementary B).
+
+    Per (layer, head, voxel), the tokens of this call are processed in index order n = 0..N-1
+    (voxels are independent). For a token m with key k_m:
+      * if G is nonempty: p = argmax cos_k(m, G) (ties -> lower index); if cos >= lam, merge
+        G_p <- (Z_p G_p + w m) / (Z_p + w) for k and v, Z_p += w, n_p += 1, w = exp(cos),
+        score_p = max(score_p, score_m); otherwise append m to E. If G is empty, append to E.
+      * if |E| reaches E: pivot q = argmax score in E (ties -> lowest index),
+        omega_i = exp(cos_k(m_i, m_q)), new = sum(omega m) / sum(omega) for k and v,
+        Z = sum(omega), n = E, score = score_q; clear E. If |G| == G first re-merge: l = argmin Z
+        (ties -> lowest index), p = argmax over G minus l of cos_k(l, p),
+        w_hat = e^-1 Z_l exp(cos), G_p <- (Z_p G_p + w_hat G_l) / (Z_p + w_hat), Z_p += w_hat,
+        n_p += n_l, score_p = max(score_p, score_l), pop l. The new representative goes into the
+        lowest free slot of G.
+    `MergeWeighting.UNIFORM` sets w and omega to 1 and w_hat to Z_l (every token weighs 1). Cosines use norms clamped to 1e-6 and
+    are clipped to [-1, 1] (so lam = -1 merges everything); arithmetic is float32 and results are
+    rounded to the cache dtype when stored.
+
+    Args:
+      store: the VoxelStore.
+      slot: [L, H, N] int32 voxel slot of each token; -1 (or anything outside [0, V)) = ignored,
+        not counted (see the module doc for `dropped`).
+      k, v: [L, H, N, D] the tokens' keys and values.
+      score: [L, H, N] float importance scores (used for the aggregation pivot).
+      lam: similarity threshold (traced: changing it does not recompile).
+      weighting: MergeWeighting.
+      group_block: static; voxels per (layer, head) processed together (bounds the working set
+        to about L*H*group_block*(G+E)*D*2 float32 per rank step; the result does not depend on it).
+
+    Implementation: tokens are sorted by (slot, index) per (layer, head) and grouped by voxel;
+    groups are ordered by size and cut into blocks of `group_block`. For each block (an outer
+    `lax.while_loop` over the blocks in use), a `lax.while_loop` over the within-voxel rank r
+    (trip count = the block's largest group) processes, in parallel for every voxel of the block,
+    its r-th token: gather the voxel's state, apply `_merge_step`, scatter it back (distinct
+    voxels, so no write conflicts). Not donated: jit the caller with the store donated.
+    """
+    check_store(store)
+    L, H, V, G, E, D = store_dims(store)
+    _check_array("slot", slot, (L, H, None), "int")
+    N = slot.shape[2]
+    _check_array("k", k, (L, H, N, D), "float")
+    _check_array("v", v, (L, H, N, D), "float")
+    _check_array("score", score, (L, H, N), "float")
+    if not isinstance(weighting, MergeWeighting):
+        raise TypeError(f"weighting must be a MergeWeighting, got {weighting!r}")
+    if isinstance(lam, (int, float, np.number)) and not math.isfinite(lam):
+        raise ValueError(f"lam must be finite, got {lam}")
+    group_block = _check_pos_int("group_block", group_block)
+    if N == 0:
+        return store
+    return _merge_tokens_jit(store, slot.astype(jnp.int32), k, v, score, lam,
+                             weighting=weighting, group_block=group_block)
+
+
+# ----------------------------------------------------------------------------------------------
+# Stats
+# ----------------------------------------------------------------------------------------------
+
+
+def active_voxels(store: VoxelStore) -> jax.Array:
+    """[] int32: voxel slots in use."""
+    return store.n_used
+
+
+def store_occupancy(store: VoxelStore) -> tuple[jax.Array, jax.Array]:
+    """(n_g [] int32, n_e [] int32): valid representatives / buffered tokens over all L, H, V."""
+    return (jnp.sum(store.g_valid, dtype=jnp.int32), jnp.sum(store.e_valid, dtype=jnp.int32))
+
+
+def voxel_store_bytes(store: VoxelStore) -> int:
+    """Allocated bytes of every array of the store (static: from shapes and dtypes)."""
+    return int(sum(math.prod(x.shape) * jnp.dtype(x.dtype).itemsize for x in store))
