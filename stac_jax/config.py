@@ -6,6 +6,9 @@ import enum
 import json
 from typing import Any, Mapping, Sequence
 
+from stac_jax.cache.temporal import SelectionMode  # noqa: F401  (re-exported: the ablation enums)
+from stac_jax.cache.voxel import MergeWeighting  # noqa: F401
+
 
 class ModelKind(enum.Enum):
     """Which released wrapper a checkpoint comes from (one architecture, see architecture.md §0)."""
@@ -122,16 +125,6 @@ class CameraCacheMode(enum.Enum):
     SHARED = "shared"  # one cache per layer shared by the iterations: upstream StreamVGGT.inference
 
 
-class SelectionMode(enum.Enum):
-    TOP_K = "top_k"
-    RANDOM = "random"
-
-
-class MergeWeighting(enum.Enum):
-    COSINE_EXP = "cosine_exp"
-    UNIFORM = "uniform"
-
-
 @dataclasses.dataclass(frozen=True)
 class StacOptions:
     """Every STAC default from the paper (Implementation Details) as a field, plus ablation switches."""
@@ -154,6 +147,25 @@ class StacOptions:
     weighting: MergeWeighting = MergeWeighting.COSINE_EXP
     camera_frames: int = 256  # camera-head cache: frame 0 + the last camera_frames frames
     seed: int = 0  # for random selection
+
+    def __post_init__(self):
+        if not 0.0 < self.gamma <= 1.0:
+            raise ValueError(f"gamma must be in (0, 1], got {self.gamma}")
+        if self.voxel_size <= 0:
+            raise ValueError(f"voxel_size must be > 0, got {self.voxel_size}")
+        for name in ("merged_per_voxel", "buffered_per_voxel", "window_frames", "max_voxels", "camera_frames"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.anchor_frames < 0 or self.retrieval_frames < 0 or self.retrieval_radius < 0:
+            raise ValueError("anchor_frames, retrieval_frames and retrieval_radius must be >= 0")
+
+    def anchor_tokens(self, tokens_per_frame: int) -> int:
+        """K: anchors kept per (layer, head); 0 when the anchor ablation is on."""
+        return int(round(self.anchor_frames * tokens_per_frame)) if self.use_anchors else 0
+
+    def retrieved_tokens(self, tokens_per_frame: int) -> int:
+        """R: retrieved voxel tokens per (layer, head); 0 without the spatial cache."""
+        return int(round(self.retrieval_frames * tokens_per_frame)) if self.use_spatial else 0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -179,6 +191,11 @@ class CacheConfig:
 
     @classmethod
     def stac(cls, **options) -> "CacheConfig":
+        """STAC with the paper's defaults; any `StacOptions` field can be overridden (enums or their strings)."""
+        if "selection" in options:
+            options["selection"] = as_enum(SelectionMode, options["selection"])
+        if "weighting" in options:
+            options["weighting"] = as_enum(MergeWeighting, options["weighting"])
         return cls(CachePolicy.STAC, stac_options=StacOptions(**options))
 
     @classmethod

@@ -128,7 +128,9 @@ class Session:
             raise ValueError(f"the full cache holds {cap} frames and frame {self._next_index + t - 1} would exceed it; "
                              "use CacheConfig.full(max_frames=...) with a larger capacity, or a window/stac cache")
         if self._cache is None:
-            self._cache = self.policy.init(StreamShape(1, self.chunk_size, *self._hw))
+            cache = self.policy.init(StreamShape(1, self.chunk_size, *self._hw))
+            # the step donates the cache: every leaf must own its buffer (init may share zero arrays)
+            self._cache = jax.tree.map(lambda x: jnp.array(x, copy=True), cache)
         step = self._step_for(t)
         start = time.perf_counter()
         out, self._cache = step(self._params, self._cache, jnp.asarray(frames))

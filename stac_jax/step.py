@@ -123,10 +123,11 @@ def make_step(model_cfg: ModelConfig, policy, shape: StreamShape, dtype, camera_
                           need_colsum=policy.needs_colsum, return_layers=return_layers)
         new_cache, stats = policy.update(cache, out, frame_idx, shape)
         new_cache = new_cache._replace(frames_seen=cache.frames_seen + t)
+        # same avals in and out (no weak types, no dtype drift), so the next call never retraces
+        new_cache = jax.tree.map(lambda n, o: jax.lax.convert_element_type(n, o.dtype), new_cache, cache)
         extr, intr = pose_encoding_to_extri_intri(out.pose_enc, (shape.height, shape.width))
         res = StepOut(out.depth, out.depth_conf, out.world_points, out.world_points_conf, out.pose_enc, extr, intr,
                       stats, out.layers)
         return res, new_cache
 
-    donate = (1,) if jax.default_backend() != "cpu" else ()
-    return jax.jit(step, donate_argnums=donate)
+    return jax.jit(step, donate_argnums=(1,))  # the old cache is consumed: updates happen in place
