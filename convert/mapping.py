@@ -14,16 +14,17 @@ import numpy as np
 IGNORED_PREFIXES = ("track_head.",)  # the track head is out of scope (architecture.md §1.10)
 
 
+# Transforms return views; convert_state_dict makes the real arrays contiguous (shapes_only never copies).
 def _linear(w):  # torch Linear (out, in) -> Dense kernel (in, out)
-    return np.ascontiguousarray(w.T)
+    return w.T
 
 
 def _conv(w):  # torch Conv2d OIHW -> HWIO
-    return np.ascontiguousarray(w.transpose(2, 3, 1, 0))
+    return w.transpose(2, 3, 1, 0)
 
 
 def _conv_transpose(w):  # torch ConvTranspose2d (in, out, kh, kw) -> (kh, kw, in, out), see dpt_head.ConvTranspose
-    return np.ascontiguousarray(w.transpose(2, 3, 0, 1))
+    return w.transpose(2, 3, 0, 1)
 
 
 def _same(w):
@@ -166,7 +167,7 @@ def convert_state_dict(state: Mapping[str, np.ndarray], target: Mapping, *, shap
             if not np.issubdtype(arr.dtype, np.floating):
                 mismatched.append(f"{key}: dtype {arr.dtype} is not floating point")
                 continue
-            converted = transform(arr.astype(np.float32))
+            converted = np.ascontiguousarray(transform(arr.astype(np.float32)))
             got = tuple(converted.shape)
         if got != want:
             mismatched.append(f"{key} -> {path}: checkpoint shape {tuple(value.shape)} gives {got}, model wants {want}")

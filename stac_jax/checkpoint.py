@@ -57,6 +57,18 @@ def param_shapes(cfg: ModelConfig):
     return jax.eval_shape(init)
 
 
+def _describe_mismatch(got, want, limit: int = 5) -> str:
+    """Name the params whose (shape, dtype) differ between the restored tree and the config's tree."""
+    flat_got = {jax.tree_util.keystr(k): v for k, v in jax.tree_util.tree_flatten_with_path(
+        got, is_leaf=lambda x: isinstance(x, tuple))[0]}
+    flat_want = {jax.tree_util.keystr(k): v for k, v in jax.tree_util.tree_flatten_with_path(
+        want, is_leaf=lambda x: isinstance(x, tuple))[0]}
+    bad = [f"{k} is {flat_got.get(k, 'absent')} in params/, the config wants {flat_want.get(k, 'none')}"
+           for k in sorted(set(flat_got) | set(flat_want)) if flat_got.get(k) != flat_want.get(k)]
+    more = f" (and {len(bad) - limit} more)" if len(bad) > limit else ""
+    return "; ".join(bad[:limit]) + more
+
+
 def save(path, params, cfg: ModelConfig, kind: ModelKind, *, extra: dict | None = None, overwrite: bool = False):
     """Write a checkpoint directory. Refuses to touch an existing path unless overwrite=True."""
     import orbax.checkpoint as ocp
@@ -120,8 +132,9 @@ def load(path) -> Model:
     got = jax.tree.map(lambda x: (tuple(x.shape), str(x.dtype)), params)
     want = jax.tree.map(lambda x: (tuple(x.shape), str(x.dtype)), target)
     if jax.tree.structure(got) != jax.tree.structure(want) or got != want:
-        raise CheckpointError(f"{path}: restored params do not match the model config")
+        raise CheckpointError(f"{path}: restored params do not match the model config in {META}: "
+                              + _describe_mismatch(got, want))
     for leaf in jax.tree.leaves(params):
-        if not bool(jnp.all(jnp.isfinite(leaf))):
+        if not np.isfinite(np.asarray(leaf)).all():  # numpy: a jnp check compiles once per leaf shape (~8 s)
             raise CheckpointError(f"{path}: params contain NaN or inf")
     return Model(params, cfg, kind, os.fspath(path))

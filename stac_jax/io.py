@@ -122,11 +122,17 @@ def list_images(directory: str | os.PathLike) -> list[str]:
 
 def write_ply(path, points: np.ndarray, colors: np.ndarray | None = None) -> None:
     """Binary little-endian PLY of points [N, 3] float and optional colors [N, 3] in [0, 1] or uint8."""
-    points = np.asarray(points, np.float32).reshape(-1, 3)
+    points = np.asarray(points, np.float32)
+    if points.ndim < 1 or points.shape[-1] != 3:
+        raise ValueError(f"points must be [..., 3]; got shape {points.shape}")
+    points = points.reshape(-1, 3)
     n = len(points)
     props = [("x", "f4"), ("y", "f4"), ("z", "f4")]
     if colors is not None:
-        colors = np.asarray(colors).reshape(-1, 3)
+        colors = np.asarray(colors)
+        if colors.size != points.size or colors.shape[-1:] != (3,):
+            raise ValueError(f"colors must be [..., 3] with one colour per point ({n}); got shape {colors.shape}")
+        colors = colors.reshape(-1, 3)
         if colors.dtype != np.uint8:
             colors = np.clip(np.round(colors * 255.0), 0, 255).astype(np.uint8)
         props += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
