@@ -66,6 +66,8 @@ class Session:
             raise ValueError(f"dtype must be one of {sorted(DTYPES)}, got {dtype!r}")
         if int(chunk_size) < 1:
             raise ValueError("chunk_size must be >= 1")
+        if preprocess_mode not in ("crop", "pad"):
+            raise ValueError(f"preprocess_mode must be 'crop' or 'pad', got {preprocess_mode!r}")
         self.model = model
         self.cache_config = cache if cache is not None else CacheConfig.full()
         self.chunk_size = int(chunk_size)
@@ -85,6 +87,11 @@ class Session:
     # -- public ----------------------------------------------------------------------------------------------
     def push(self, frame) -> list[FrameResult]:
         """Add one [H, W, 3] frame; returns the results completed by it (a whole chunk, or nothing)."""
+        cap = self.policy.capacity_frames()
+        if cap is not None and self._next_index + len(self._pending) + 1 > cap:
+            raise ValueError(f"the full cache holds {cap} frames and frame {self._next_index + len(self._pending)} "
+                             "would exceed it; use CacheConfig.full(max_frames=...) with a larger capacity, "
+                             "or a window/stac cache")
         img = preprocess_frame(_check_frame(frame), self.preprocess_mode)
         if self._hw is None:
             self._hw = img.shape[:2]
@@ -155,8 +162,15 @@ class Session:
 def stream(frames: Iterable, model: Model, cache: CacheConfig | None = None, chunk_size: int = 1,
            camera_cache: str | CameraCacheMode = "per_iteration", dtype: str = "float32",
            preprocess_mode: str = "crop") -> Iterator[FrameResult]:
-    """Lazily stream an iterable of [H, W, 3] frames through a `Session`, yielding one `FrameResult` per frame."""
+    """Lazily stream an iterable of [H, W, 3] frames through a `Session`, yielding one `FrameResult` per frame.
+
+    Arguments are checked when `stream` is called; frames are pulled one chunk at a time.
+    """
     session = Session(model, cache, chunk_size, camera_cache, dtype, preprocess_mode)
-    for frame in frames:
-        yield from session.push(frame)
-    yield from session.flush()
+
+    def results():
+        for frame in frames:
+            yield from session.push(frame)
+        yield from session.flush()
+
+    return results()

@@ -38,13 +38,14 @@ def frame_slot(frame_idx, window: int | None):
 
 def init_kv_slots(layers, batch, slots, tokens, heads, head_dim, dtype) -> KVSlots:
     c = slots * tokens
-    z = jnp.zeros((layers, batch, c, heads, head_dim), dtype)
-    return KVSlots(z, z, jnp.full((layers, batch, heads, c), NEG_INF, jnp.float32))
+    shape = (layers, batch, c, heads, head_dim)  # separate buffers: the step donates the cache
+    return KVSlots(jnp.zeros(shape, dtype), jnp.zeros(shape, dtype), jnp.full((layers, batch, heads, c), NEG_INF, jnp.float32))
 
 
 def init_camera_slots(iters, layers, batch, entries, heads, head_dim, dtype=jnp.float32) -> CameraSlots:
-    z = jnp.zeros((iters, layers, batch, entries, heads, head_dim), dtype)
-    return CameraSlots(z, z, jnp.full((iters, batch, entries), NEG_INF, jnp.float32))
+    shape = (iters, layers, batch, entries, heads, head_dim)
+    return CameraSlots(jnp.zeros(shape, dtype), jnp.zeros(shape, dtype),
+                       jnp.full((iters, batch, entries), NEG_INF, jnp.float32))
 
 
 def write_frames(cache: KVSlots, k_new, v_new, slots, tokens: int) -> KVSlots:
