@@ -49,7 +49,7 @@ def main(argv=None) -> int:
     ap.add_argument("--stride", type=int, default=None)
     ap.add_argument("--size", type=int, default=518)
     ap.add_argument("--window", type=int, default=224)
-    ap.add_argument("--chunk-size", type=int, default=1)
+    ap.add_argument("--chunk-size", type=int, default=None, help="frames per step (default: 4 for stac, else 1)")
     ap.add_argument("--dtype", default="float32")
     ap.add_argument("--max-frames", type=int, default=None)
     ap.add_argument("--sequences", nargs="+", default=None)

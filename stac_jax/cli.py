@@ -18,7 +18,7 @@ def _add_reconstruct(sub):
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--cache", default="full", help="full | window:N | stac (default full)")
     p.add_argument("--max-frames", type=int, default=None, help="capacity of the full cache (default: #images)")
-    p.add_argument("--chunk-size", type=int, default=1)
+    p.add_argument("--chunk-size", type=int, default=None, help="frames per step (default: 4 for stac, else 1)")
     p.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
     p.add_argument("--conf-percentile", type=float, default=50.0, help="keep points above this confidence percentile")
     p.add_argument("--mode", default="crop", choices=["crop", "pad"], help="preprocessing of non-/14 sizes")

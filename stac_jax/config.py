@@ -147,13 +147,19 @@ class StacOptions:
     weighting: MergeWeighting = MergeWeighting.COSINE_EXP
     camera_frames: int = 256  # camera-head cache: frame 0 + the last camera_frames frames
     seed: int = 0  # for random selection
+    chunk_size: int = 4  # frames per step when the Session's chunk_size is left as None (ablation CO: 1)
 
     def __post_init__(self):
         if not 0.0 < self.gamma <= 1.0:
             raise ValueError(f"gamma must be in (0, 1], got {self.gamma}")
         if self.voxel_size <= 0:
             raise ValueError(f"voxel_size must be > 0, got {self.voxel_size}")
-        for name in ("merged_per_voxel", "buffered_per_voxel", "window_frames", "max_voxels", "camera_frames"):
+        if self.merged_per_voxel < 2:
+            raise ValueError("merged_per_voxel (|G|) must be >= 2: re-merging needs a second representative")
+        if self.chunk_size > self.window_frames:
+            raise ValueError(f"chunk_size {self.chunk_size} must not exceed window_frames {self.window_frames}")
+        for name in ("merged_per_voxel", "buffered_per_voxel", "window_frames", "max_voxels", "camera_frames",
+                     "chunk_size"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.anchor_frames < 0 or self.retrieval_frames < 0 or self.retrieval_radius < 0:
@@ -171,6 +177,11 @@ class StacOptions:
 @dataclasses.dataclass(frozen=True)
 class CacheConfig:
     """The global-attention cache policy. Build with `full()`, `window()` or `stac()`."""
+
+    def default_chunk_size(self) -> int:
+        """Frames per step when the caller does not say: STAC's chunk_size (4), else 1 (plain causal)."""
+        return self.stac_options.chunk_size if self.policy is CachePolicy.STAC else 1
+
 
     policy: CachePolicy
     max_frames: int = 0  # FULL: capacity in frames

@@ -30,7 +30,7 @@ def _frames(paths):
         yield read_rgb(p)
 
 
-def reconstruct(images_dir, checkpoint, out_dir, cache: CacheConfig, *, chunk_size=1, dtype="float32",
+def reconstruct(images_dir, checkpoint, out_dir, cache: CacheConfig, *, chunk_size=None, dtype="float32",
                 conf_percentile=50.0, max_points=2_000_000, mode="crop", force=False, progress=True) -> dict:
     """Run streaming reconstruction; returns the stats dict also written to `stats.json`."""
     paths = list_images(images_dir)
@@ -63,7 +63,7 @@ def reconstruct(images_dir, checkpoint, out_dir, cache: CacheConfig, *, chunk_si
     write_tum(os.path.join(out_dir, "trajectory.txt"), range(len(c2w)), np.stack(c2w))
     stats = {
         "frames": len(c2w), "images_dir": os.fspath(images_dir), "checkpoint": os.fspath(checkpoint),
-        "cache": cache.policy.value, "chunk_size": chunk_size, "dtype": dtype, "points_written": int(len(idx)),
+        "cache": cache.policy.value, "chunk_size": chunk_size or cache.default_chunk_size(), "dtype": dtype, "points_written": int(len(idx)),
         "conf_percentile": conf_percentile, "seconds": elapsed, "fps": len(c2w) / elapsed,
         "step_ms_mean": float(np.mean(steps)), "step_ms_median": float(np.median(steps)),
         "last_step": {k: v for k, v in last.items() if np.isscalar(v)},

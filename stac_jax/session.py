@@ -14,12 +14,35 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from stac_jax.attention import AttentionImpl
 from stac_jax.checkpoint import Model
 from stac_jax.config import CacheConfig, CameraCacheMode, as_enum
 from stac_jax.io import preprocess_frame
 from stac_jax.step import StreamShape, make_policy, make_step
 
 DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
+
+# Jitted steps shared by every Session with the same static configuration, so a new stream of the same shape
+# (the next sequence of an evaluation, say) does not compile again. Key -> (jitted step, [trace count]).
+_STEP_CACHE: dict = {}
+
+
+def clear_step_cache() -> None:
+    """Forget the shared compiled steps (the next Session compiles afresh)."""
+    _STEP_CACHE.clear()
+
+
+def _shared_step(model_cfg, cache_cfg, policy, shape, dtype, camera_mode, attention):
+    key = (model_cfg, cache_cfg, shape, jnp.dtype(dtype).name, camera_mode, attention)
+    if key not in _STEP_CACHE:
+        counter = [0]
+
+        def count():
+            counter[0] += 1
+
+        _STEP_CACHE[key] = (make_step(model_cfg, policy, shape, dtype, camera_mode, on_trace=count,
+                                       attention=attention), counter)
+    return _STEP_CACHE[key]
 
 
 @dataclasses.dataclass
@@ -57,27 +80,29 @@ def _check_frame(frame) -> np.ndarray:
 class Session:
     """Streaming reconstruction of one video (batch 1) with a fixed-capacity cache."""
 
-    def __init__(self, model: Model, cache: CacheConfig | None = None, chunk_size: int = 1,
+    def __init__(self, model: Model, cache: CacheConfig | None = None, chunk_size: int | None = None,
                  camera_cache: str | CameraCacheMode = "per_iteration", dtype: str = "float32",
-                 preprocess_mode: str = "crop"):
+                 preprocess_mode: str = "crop", attention: str | AttentionImpl = "auto"):
         if not isinstance(model, Model):
             raise TypeError("model must be a stac_jax.Model (use stac_jax.load)")
         if dtype not in DTYPES:
             raise ValueError(f"dtype must be one of {sorted(DTYPES)}, got {dtype!r}")
+        self.cache_config = cache if cache is not None else CacheConfig.full()
+        if chunk_size is None:
+            chunk_size = self.cache_config.default_chunk_size()
         if int(chunk_size) < 1:
             raise ValueError("chunk_size must be >= 1")
         if preprocess_mode not in ("crop", "pad"):
             raise ValueError(f"preprocess_mode must be 'crop' or 'pad', got {preprocess_mode!r}")
         self.model = model
-        self.cache_config = cache if cache is not None else CacheConfig.full()
         self.chunk_size = int(chunk_size)
         self.camera_mode = as_enum(CameraCacheMode, camera_cache)
         self.dtype = DTYPES[dtype]
         self.preprocess_mode = preprocess_mode
+        self.attention = as_enum(AttentionImpl, attention)
         self.policy = make_policy(model.config, self.cache_config, self.camera_mode, self.dtype)
         self.policy.check_chunk(self.chunk_size)
-        self.traces = 0  # how many times a step was traced (= compiled)
-        self._steps: dict[int, object] = {}
+        self.traces = 0  # how many times this session's calls traced (= compiled) a step
         self._pending: list[np.ndarray] = []
         self._hw: tuple[int, int] | None = None
         self._cache = None
@@ -117,15 +142,9 @@ class Session:
         return self._cache
 
     # -- internals -------------------------------------------------------------------------------------------
-    def _count_trace(self):
-        self.traces += 1
-
     def _step_for(self, t: int):
-        if t not in self._steps:
-            shape = StreamShape(1, t, *self._hw)
-            self._steps[t] = make_step(self.model.config, self.policy, shape, self.dtype, self.camera_mode,
-                                       on_trace=self._count_trace)
-        return self._steps[t]
+        return _shared_step(self.model.config, self.cache_config, self.policy, StreamShape(1, t, *self._hw),
+                            self.dtype, self.camera_mode, self.attention)
 
     def _run(self) -> list[FrameResult]:
         frames = np.stack(self._pending)[None]  # [1, T, H, W, 3]
@@ -138,11 +157,13 @@ class Session:
             cache = self.policy.init(StreamShape(1, self.chunk_size, *self._hw))
             # the step donates the cache: every leaf must own its buffer (init may share zero arrays)
             self._cache = jax.tree.map(lambda x: jnp.array(x, copy=True), cache)
-        step = self._step_for(t)
+        step, counter = self._step_for(t)
+        before = counter[0]
         start = time.perf_counter()
         out, self._cache = step(self._params, self._cache, jnp.asarray(frames))
         out = jax.tree.map(np.asarray, out)  # blocks until the step is done
         step_ms = (time.perf_counter() - start) * 1000.0
+        self.traces += counter[0] - before
         stats = {k: (v.item() if np.ndim(v) == 0 else v) for k, v in out.stats.items()}
         stats.update(self.policy.memory_stats(self._cache, stats))
         stats["step_ms"] = step_ms
@@ -159,14 +180,15 @@ class Session:
         return results
 
 
-def stream(frames: Iterable, model: Model, cache: CacheConfig | None = None, chunk_size: int = 1,
+def stream(frames: Iterable, model: Model, cache: CacheConfig | None = None, chunk_size: int | None = None,
            camera_cache: str | CameraCacheMode = "per_iteration", dtype: str = "float32",
-           preprocess_mode: str = "crop") -> Iterator[FrameResult]:
+           preprocess_mode: str = "crop", attention: str | AttentionImpl = "auto") -> Iterator[FrameResult]:
     """Lazily stream an iterable of [H, W, 3] frames through a `Session`, yielding one `FrameResult` per frame.
 
-    Arguments are checked when `stream` is called; frames are pulled one chunk at a time.
+    Arguments are checked when `stream` is called; frames are pulled one chunk at a time. `chunk_size=None` means
+    the policy's default: 4 frames for STAC (the paper's setting), 1 (plain causal streaming) otherwise.
     """
-    session = Session(model, cache, chunk_size, camera_cache, dtype, preprocess_mode)
+    session = Session(model, cache, chunk_size, camera_cache, dtype, preprocess_mode, attention)
 
     def results():
         for frame in frames:

@@ -11,6 +11,7 @@ from typing import Any, Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from stac_jax.attention import AttentionImpl
 from stac_jax.cache import frames as fr
 from stac_jax.config import CacheConfig, CachePolicy, CameraCacheMode, ModelConfig
 from stac_jax.model.aggregator import GlobalContext
@@ -107,9 +108,10 @@ def make_policy(model_cfg, cache_cfg: CacheConfig, camera_mode: CameraCacheMode,
 
 
 def make_step(model_cfg: ModelConfig, policy, shape: StreamShape, dtype, camera_mode: CameraCacheMode,
-              return_layers: bool = False, on_trace: Callable[[], None] | None = None):
+              return_layers: bool = False, on_trace: Callable[[], None] | None = None,
+              attention: AttentionImpl = AttentionImpl.AUTO):
     """Build the jitted step for one stream shape. `on_trace` is called each time the step is traced."""
-    model = CausalVGGT(model_cfg, dtype, camera_mode is CameraCacheMode.SHARED)
+    model = CausalVGGT(model_cfg, dtype, camera_mode is CameraCacheMode.SHARED, attention)
 
     def step(params, cache: StreamCache, frames):
         if on_trace is not None:

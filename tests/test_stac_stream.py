@@ -7,6 +7,7 @@ import pytest
 
 import stac_jax
 from conftest import frames_of
+from stac_jax.session import clear_step_cache
 
 SMALL = dict(max_voxels=256)  # keeps the voxel store small for CPU tests; capacity is a config field
 
@@ -22,7 +23,9 @@ def synthetic_stream(ref, n):
     return out
 
 
-def run(model, frames, cache, chunk=4):
+def run(model, frames, cache, chunk=4, fresh=False):
+    if fresh:
+        clear_step_cache()  # count this stream's own compilations
     session = stac_jax.Session(model, cache=cache, chunk_size=chunk)
     results = []
     for f in frames:
@@ -63,7 +66,8 @@ ABLATIONS = {
 def test_200_frame_stream_has_bounded_memory(s3r_model, s3r_ref, name):
     opts = dict(SMALL, **ABLATIONS[name])
     chunk = 1 if name == "chunk_one_CO" else 4
-    results, session = run(s3r_model, synthetic_stream(s3r_ref, 200), stac_jax.CacheConfig.stac(**opts), chunk)
+    results, session = run(s3r_model, synthetic_stream(s3r_ref, 200), stac_jax.CacheConfig.stac(**opts), chunk,
+                           fresh=True)
     assert [r.index for r in results] == list(range(200))
     assert session.traces == 1, f"{session.traces} compilations over 200 frames"
     for r in results:
@@ -112,7 +116,8 @@ def test_zero_motion_stream_stays_bounded(s3r_model, s3r_ref):
     so a few new voxels can appear, but memory stays bounded and nothing breaks. (The exact algorithmic case,
     identical points and keys every step, is tested in test_stac_policy.py.)"""
     frame = frames_of(s3r_ref)[3]
-    results, session = run(s3r_model, [frame] * 48, stac_jax.CacheConfig.stac(conf_threshold=1.0, **SMALL))
+    results, session = run(s3r_model, [frame] * 48, stac_jax.CacheConfig.stac(conf_threshold=1.0, **SMALL),
+                           fresh=True)
     assert session.traces == 1
     assert all(np.all(np.isfinite(r.depth)) and np.all(np.isfinite(r.world_points)) for r in results)
     for r in results:

@@ -6,6 +6,7 @@ import pytest
 
 import stac_jax
 from conftest import frames_of
+from stac_jax.session import clear_step_cache
 
 
 def long_stream(ref, n):
@@ -16,6 +17,7 @@ def long_stream(ref, n):
 
 @pytest.mark.parametrize("cache", [stac_jax.CacheConfig.full(12), stac_jax.CacheConfig.window(3)])
 def test_step_compiles_once_over_12_frames(s3r_model, s3r_ref, cache):
+    clear_step_cache()
     session = stac_jax.Session(s3r_model, cache=cache)
     results = []
     for frame in long_stream(s3r_ref, 12):
@@ -33,6 +35,7 @@ def test_step_compiles_once_over_12_frames(s3r_model, s3r_ref, cache):
 
 
 def test_chunked_stream_compiles_once_and_tail_once(s3r_model, s3r_ref):
+    clear_step_cache()
     session = stac_jax.Session(s3r_model, cache=stac_jax.CacheConfig.full(12), chunk_size=4)
     results = []
     for frame in long_stream(s3r_ref, 10):
@@ -41,6 +44,15 @@ def test_chunked_stream_compiles_once_and_tail_once(s3r_model, s3r_ref):
     results += session.flush()
     assert [r.index for r in results] == list(range(10))
     assert session.traces == 2  # the partial last chunk (2 frames) is one more shape
+    # a second stream of the same shape and configuration reuses both compiled steps
+    again = stac_jax.Session(s3r_model, cache=stac_jax.CacheConfig.full(12), chunk_size=4)
+    more = []
+    for frame in long_stream(s3r_ref, 10):
+        more += again.push(frame)
+    more += again.flush()
+    assert again.traces == 0 and len(more) == 10
+    for a, b in zip(results, more):
+        np.testing.assert_array_equal(a.world_points, b.world_points)
 
 
 def test_chunk_of_one_frame_each_equals_plain_causal(s3r_model, s3r_ref):

@@ -106,7 +106,7 @@ class EvalConfig:
     size: int = 518  # recon width (518 → 518×392) / long side for pose and depth (§2.1)
     window: int = 224  # recon central window (§1.5)
     points: PointSource = PointSource.DEPTH
-    chunk_size: int = 1
+    chunk_size: int | None = None  # None: the cache policy's default (STAC 4, else 1)
     dtype: str = "float32"
     sequences: tuple[str, ...] | None = None
     max_frames: int | None = None  # keep only the first N (key)frames of each sequence
@@ -122,9 +122,8 @@ class EvalConfig:
             raise TypeError(f"cache must be a CacheSpec, got {self.cache!r}")
         if self.size % 14 or self.size <= 0:
             raise ValueError(f"size must be a positive multiple of 14, got {self.size}")
-        for name in ("chunk_size",):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1")
+        if self.chunk_size is not None and self.chunk_size < 1:
+            raise ValueError("chunk_size must be >= 1")
         if self.max_frames is not None and self.max_frames < 1:
             raise ValueError("max_frames must be >= 1")
         if self.warmup < 0:
@@ -260,12 +259,15 @@ def _kv(stats: dict) -> tuple[float, float]:
 
 
 def stream_sequence(frames: np.ndarray, model, cache_config, stream_fn: Callable, *,
-                    chunk_size: int = 1, dtype: str = "float32", keep_points: bool = False,
+                    chunk_size: int | None = None, dtype: str = "float32", keep_points: bool = False,
                     warmup: int = 1, progress=None) -> StreamOutputs:
     """Run `stream_fn(frames, model, cache=..., chunk_size=..., dtype=...)` and collect outputs."""
     depth, points, extr, intr = [], [], [], []
     kv_total = kv_runtime = 0.0
     step_ms = []
+    if chunk_size is None:  # the policy's default (STAC 4, else 1); test doubles without one stream frame by frame
+        default = getattr(cache_config, "default_chunk_size", None)
+        chunk_size = default() if callable(default) else 1
     skip = -(-warmup // chunk_size) * chunk_size  # whole chunks
     start = time.perf_counter()
     warm_end = start if skip == 0 else None
@@ -494,7 +496,7 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--window", type=int, default=224, help="recon central window (224)")
     p.add_argument("--points", choices=[s.value for s in PointSource], default="depth",
                    help="recon points: depth (unprojected, STream3R/STAC) or head (StreamVGGT)")
-    p.add_argument("--chunk-size", type=int, default=1)
+    p.add_argument("--chunk-size", type=int, default=None, help="frames per step (default: 4 for stac, else 1)")
     p.add_argument("--dtype", default="float32")
     p.add_argument("--sequences", nargs="+", default=None, help="evaluate only these sequences")
     p.add_argument("--max-frames", type=int, default=None, help="first N keyframes per sequence")

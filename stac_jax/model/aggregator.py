@@ -11,6 +11,7 @@ from typing import NamedTuple
 import flax.linen as nn
 import jax.numpy as jnp
 
+from stac_jax.attention import AttentionImpl
 from stac_jax.config import ModelConfig
 from stac_jax.model.encoder import DinoEncoder, normalize_images
 from stac_jax.model.layers import F32, Block
@@ -41,6 +42,7 @@ def patch_positions(h: int, w: int, num_special: int):
 class Aggregator(nn.Module):
     cfg: ModelConfig
     dtype: jnp.dtype = F32
+    impl: AttentionImpl = AttentionImpl.AUTO
 
     @nn.compact
     def __call__(self, images, is_first, context: GlobalContext, need_colsum: bool = False) -> AggregatorOut:
@@ -72,7 +74,7 @@ class Aggregator(nn.Module):
             g = tokens.reshape(b, s * p, c)
             ctx = (context.k[i], context.v[i], context.bias[i])
             g, (k, v), colsum = Block(c, cfg.num_heads, cfg.mlp_ratio, 1e-5, True, cfg.rope_freq, self.dtype,
-                                      name=f"global_blocks_{i}")(g, pos_global, ctx, need_colsum)
+                                      self.impl, name=f"global_blocks_{i}")(g, pos_global, ctx, need_colsum)
             ks.append(k)
             vs.append(v)
             colsums.append(colsum)

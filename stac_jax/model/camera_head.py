@@ -6,6 +6,7 @@ from typing import NamedTuple
 import flax.linen as nn
 import jax.numpy as jnp
 
+from stac_jax.attention import AttentionImpl
 from stac_jax.model.layers import F32, Block, Mlp, layer_norm
 
 
@@ -34,6 +35,7 @@ class CameraHead(nn.Module):
     trunk_depth: int
     iterations: int = 4
     shared_cache: bool = False  # upstream StreamVGGT.inference: all iterations append to one cache per layer
+    impl: AttentionImpl = AttentionImpl.AUTO
 
     @nn.compact
     def __call__(self, cam_tokens, context: CameraContext) -> CameraOut:
@@ -44,7 +46,7 @@ class CameraHead(nn.Module):
         embed_pose = nn.Dense(self.dim, param_dtype=F32, name="embed_pose")
         modulation = nn.Dense(3 * self.dim, param_dtype=F32, name="poseLN_modulation_1")
         adaln = layer_norm(1e-6, "adaln_norm", affine=False)
-        trunk = [Block(self.dim, hc, 4.0, 1e-5, name=f"trunk_{i}") for i in range(self.trunk_depth)]
+        trunk = [Block(self.dim, hc, 4.0, 1e-5, impl=self.impl, name=f"trunk_{i}") for i in range(self.trunk_depth)]
         trunk_norm = layer_norm(1e-5, "trunk_norm")
         pose_branch = Mlp(self.dim // 2, 9, name="pose_branch")
 

@@ -11,7 +11,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from stac_jax.attention import biased_attention
+from stac_jax.attention import AttentionImpl, biased_attention
 
 Dtype = Any
 F32 = jnp.float32
@@ -86,6 +86,7 @@ class Attention(nn.Module):
     qk_norm: bool = False
     rope_base: float | None = None
     dtype: Dtype = F32
+    impl: AttentionImpl = AttentionImpl.AUTO  # implementation of the context (cache) attention
 
     @nn.compact
     def __call__(self, x, pos=None, context=None, need_colsum: bool = False):
@@ -108,7 +109,7 @@ class Attention(nn.Module):
             keys = jnp.concatenate([k_ctx.astype(k.dtype), k], axis=1)  # [B, C + N, H, D]
             vals = jnp.concatenate([v_ctx.astype(v.dtype), v], axis=1)
             bias = jnp.concatenate([bias_ctx.astype(F32), jnp.zeros((b, h, n), F32)], axis=-1)
-            o, _, colsum = biased_attention(q, keys, vals, bias, return_colsum=need_colsum)
+            o, _, colsum = biased_attention(q, keys, vals, bias, return_colsum=need_colsum, impl=self.impl)
         o = nn.Dense(self.dim, dtype=self.dtype, param_dtype=F32, name="proj")(o.reshape(b, n, self.dim))
         return o, (k, v), colsum
 
@@ -123,11 +124,12 @@ class Block(nn.Module):
     qk_norm: bool = False
     rope_base: float | None = None
     dtype: Dtype = F32
+    impl: AttentionImpl = AttentionImpl.AUTO
 
     @nn.compact
     def __call__(self, x, pos=None, context=None, need_colsum: bool = False):
         y = layer_norm(self.norm_eps, "norm1")(x).astype(self.dtype)
-        y, kv, colsum = Attention(self.dim, self.num_heads, self.qk_norm, self.rope_base, self.dtype, name="attn")(
+        y, kv, colsum = Attention(self.dim, self.num_heads, self.qk_norm, self.rope_base, self.dtype, self.impl, name="attn")(
             y, pos, context, need_colsum)
         x = x + LayerScale(self.dim, name="ls1")(y)
         y = layer_norm(self.norm_eps, "norm2")(x).astype(self.dtype)

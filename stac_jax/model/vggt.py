@@ -10,6 +10,7 @@ from typing import NamedTuple
 import flax.linen as nn
 import jax.numpy as jnp
 
+from stac_jax.attention import AttentionImpl
 from stac_jax.config import ModelConfig
 from stac_jax.model.aggregator import Aggregator, GlobalContext
 from stac_jax.model.camera_head import CameraContext, CameraHead
@@ -36,12 +37,13 @@ class CausalVGGT(nn.Module):
     cfg: ModelConfig
     dtype: jnp.dtype = F32
     shared_camera_cache: bool = False
+    attention: AttentionImpl = AttentionImpl.AUTO  # the cache attention: Pallas kernel on GPU, XLA elsewhere
 
     def setup(self):
         cfg = self.cfg
-        self.aggregator = Aggregator(cfg, self.dtype)
+        self.aggregator = Aggregator(cfg, self.dtype, self.attention)
         self.camera_head = CameraHead(2 * cfg.embed_dim, cfg.cam_heads, cfg.cam_trunk_depth, cfg.cam_iterations,
-                                      self.shared_camera_cache)
+                                      self.shared_camera_cache, self.attention)
         dpt = dict(features=cfg.dpt_features, out_channels=cfg.dpt_out_channels, layers=cfg.dpt_layers,
                    patch=cfg.patch_size, patch_start_idx=cfg.patch_start_idx)
         self.point_head = DPTHead(output_dim=4, activation="inv_log", **dpt)
