@@ -156,8 +156,6 @@ class StacOptions:
             raise ValueError(f"voxel_size must be > 0, got {self.voxel_size}")
         if self.merged_per_voxel < 2:
             raise ValueError("merged_per_voxel (|G|) must be >= 2: re-merging needs a second representative")
-        if self.chunk_size > self.window_frames:
-            raise ValueError(f"chunk_size {self.chunk_size} must not exceed window_frames {self.window_frames}")
         for name in ("merged_per_voxel", "buffered_per_voxel", "window_frames", "max_voxels", "camera_frames",
                      "chunk_size"):
             if int(getattr(self, name)) < 1:

@@ -245,3 +245,12 @@ def test_zero_motion_exact_points_and_keys():
     assert int(hist[-1]["merged_entries"]) > 0
     store = jax.tree.map(lambda x: np.asarray(x[0]), cache.extra.store)
     assert (store.g_n * store.g_valid).sum() > store.e_valid.sum()  # most repeated tokens merged
+
+
+def test_chunk_larger_than_the_window_is_refused(s3r_model):
+    with pytest.raises(ValueError, match=r"chunk_size 4 is larger than the STAC window \(2 frames\)"):
+        stac_jax.Session(s3r_model, cache=stac_jax.CacheConfig.stac(window_frames=2))  # default chunk 4
+    session = stac_jax.Session(s3r_model, cache=stac_jax.CacheConfig.stac(window_frames=2), chunk_size=2)
+    assert session.chunk_size == 2
+    assert stac_jax.Session(s3r_model, cache=stac_jax.CacheConfig.stac()).chunk_size == 4  # the paper's chunk
+    assert stac_jax.Session(s3r_model, cache=stac_jax.CacheConfig.window(5)).chunk_size == 1
