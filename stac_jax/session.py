@@ -88,6 +88,9 @@ class Session:
         if dtype not in DTYPES:
             raise ValueError(f"dtype must be one of {sorted(DTYPES)}, got {dtype!r}")
         self.cache_config = cache if cache is not None else CacheConfig.full()
+        if not isinstance(self.cache_config, CacheConfig):
+            raise TypeError(f"cache must be a stac_jax.CacheConfig (e.g. CacheConfig.stac()), got {cache!r}; "
+                            "CacheConfig.parse('window:8') reads the command-line form")
         if chunk_size is None:
             chunk_size = self.cache_config.default_chunk_size()
         if int(chunk_size) < 1:

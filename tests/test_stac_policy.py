@@ -254,3 +254,22 @@ def test_chunk_larger_than_the_window_is_refused(s3r_model):
     assert session.chunk_size == 2
     assert stac_jax.Session(s3r_model, cache=stac_jax.CacheConfig.stac()).chunk_size == 4  # the paper's chunk
     assert stac_jax.Session(s3r_model, cache=stac_jax.CacheConfig.window(5)).chunk_size == 1
+
+
+def test_spatial_cache_without_retrieval_slots_is_refused():
+    policy = StacPolicy(CFG, stac_jax.CacheConfig.stac(retrieval_frames=0.0), CameraCacheMode.PER_ITERATION,
+                        jnp.float32)
+    with pytest.raises(ValueError, match="retrieval_frames=0.0 leaves no retrieval slot.*use_spatial=False"):
+        policy.init(StreamShape(1, 4, HH, WW))
+    # without the spatial cache a zero retrieval budget is what the ablation means
+    off = StacPolicy(CFG, stac_jax.CacheConfig.stac(retrieval_frames=0.0, use_spatial=False),
+                     CameraCacheMode.PER_ITERATION, jnp.float32)
+    assert off.init(StreamShape(1, 4, HH, WW)).extra.store is None
+
+
+def test_cache_must_be_a_cache_config(s3r_model):
+    with pytest.raises(TypeError, match="cache must be a stac_jax.CacheConfig"):
+        stac_jax.Session(s3r_model, cache="stac")
+    assert stac_jax.CacheConfig.parse("window:8") == stac_jax.CacheConfig.window(8)
+    with pytest.raises(ValueError, match="unknown cache spec"):
+        stac_jax.CacheConfig.parse("lru")

@@ -69,6 +69,9 @@ class StacPolicy:
         s = self.o.window_frames
         k = self.o.anchor_tokens(p)
         r = self.o.retrieved_tokens(p)
+        if self.o.use_spatial and r < 1:
+            raise ValueError(f"retrieval_frames={self.o.retrieval_frames} leaves no retrieval slot at {p} tokens per "
+                             "frame; raise it, or turn the spatial cache off with use_spatial=False")
         return p, s, k, r
 
     def check_chunk(self, chunk: int):
