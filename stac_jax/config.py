@@ -232,6 +232,3 @@ def as_enum(enum_cls, value):
         choices = [m.value for m in enum_cls]
         raise ValueError(f"unknown {enum_cls.__name__} {value!r}; expected one of {choices}") from None
 
-
-def check_int_tuple(x: Sequence[int]) -> tuple[int, ...]:
-    return tuple(int(i) for i in x)

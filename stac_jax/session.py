@@ -151,11 +151,7 @@ class Session:
 
     def _run(self) -> list[FrameResult]:
         frames = np.stack(self._pending)[None]  # [1, T, H, W, 3]
-        t = frames.shape[1]
-        cap = self.policy.capacity_frames()
-        if cap is not None and self._next_index + t > cap:
-            raise ValueError(f"the full cache holds {cap} frames and frame {self._next_index + t - 1} would exceed it; "
-                             "use CacheConfig.full(max_frames=...) with a larger capacity, or a window/stac cache")
+        t = frames.shape[1]  # capacity was checked frame by frame in push()
         if self._cache is None:
             cache = self.policy.init(StreamShape(1, self.chunk_size, *self._hw))
             # the step donates the cache: every leaf must own its buffer (init may share zero arrays)

@@ -27,6 +27,7 @@ from typing import Callable, Iterable
 
 import numpy as np
 
+from stac_jax.config import StacOptions
 from stac_jax.eval import datasets as ds
 from stac_jax.eval.datasets.base import DatasetName, Sequence, Task
 from stac_jax.eval.datasets.preprocess import (crop_resize_recon, recon_resolution,
@@ -259,15 +260,12 @@ def _kv(stats: dict) -> tuple[float, float]:
 
 
 def stream_sequence(frames: np.ndarray, model, cache_config, stream_fn: Callable, *,
-                    chunk_size: int | None = None, dtype: str = "float32", keep_points: bool = False,
+                    chunk_size: int = 1, dtype: str = "float32", keep_points: bool = False,
                     warmup: int = 1, progress=None) -> StreamOutputs:
     """Run `stream_fn(frames, model, cache=..., chunk_size=..., dtype=...)` and collect outputs."""
     depth, points, extr, intr = [], [], [], []
     kv_total = kv_runtime = 0.0
     step_ms = []
-    if chunk_size is None:  # the policy's default (STAC 4, else 1); test doubles without one stream frame by frame
-        default = getattr(cache_config, "default_chunk_size", None)
-        chunk_size = default() if callable(default) else 1
     skip = -(-warmup // chunk_size) * chunk_size  # whole chunks
     start = time.perf_counter()
     warm_end = start if skip == 0 else None
@@ -388,6 +386,9 @@ def run_eval(config: EvalConfig, model, out_dir: Path | None = None,
     lengths = [len(s) if config.max_frames is None else min(len(s), config.max_frames)
                for s in seqs]
     cache_config = cache_factory(config.cache, max(lengths))
+    chunk_size = config.chunk_size
+    if chunk_size is None:  # the policy's default: STAC's chunk (4, the paper's), 1 for full and window
+        chunk_size = StacOptions().chunk_size if config.cache.kind is CacheKind.STAC else 1
     per_seq, kv_total, kv_runtime, fps = [], [], [], []
     keep_points = task is Task.RECON and config.points is PointSource.HEAD
     for seq in seqs:
@@ -396,7 +397,7 @@ def run_eval(config: EvalConfig, model, out_dir: Path | None = None,
                         config.progress)
         try:
             out = stream_sequence(prepared.frames, model, cache_config, stream_fn,
-                                  chunk_size=config.chunk_size, dtype=config.dtype,
+                                  chunk_size=chunk_size, dtype=config.dtype,
                                   keep_points=keep_points, warmup=config.warmup, progress=bar)
         finally:
             if bar is not None:

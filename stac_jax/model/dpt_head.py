@@ -116,7 +116,6 @@ class FusionBlock(nn.Module):
 
 class Scratch(nn.Module):
     features: int
-    output_dim: int
 
     @nn.compact
     def __call__(self, feats):
@@ -156,7 +155,7 @@ class DPTHead(nn.Module):
             elif j == 3:
                 x = conv(self.out_channels[3], 3, "resize_layers_3", stride=2, pad=1)(x)
             feats.append(x)
-        out = Scratch(self.features, self.output_dim, name="scratch")(feats)
+        out = Scratch(self.features, name="scratch")(feats)
         out = resize_align_corners(out, (h * self.patch, w * self.patch))
         out = out + 0.1 * jnp.asarray(uv_pos_embed(out.shape[1], out.shape[2], out.shape[3], width / height))
         out = conv(32, 3, "output_conv2_0")(out)
