@@ -1,29 +1,29 @@
-"""Push-style streaming `Session` and the lazy `stream()` generator over it.
+"""Host wrappers over the pure step (api.py): push-style `Session`, the lazy `stream()` and `stream_many()`.
 
-A session owns the cache pytree and one jitted step per chunk length. `push(frame)` buffers frames until a chunk
-is full, runs the step, and returns the finished frames' results (numpy, on the host); `flush()` runs a partial
-last chunk (which compiles a step for that shorter length once).
+Frames are checked and preprocessed on the host (numpy), batched into [B, T, H, W, 3] chunks, and run through one
+jitted step shared by every wrapper with the same static spec. A partial last chunk or a finished stream runs in
+the same compiled step with its missing frames masked (`frame_valid`), so a stream shape compiles once.
+`stream`/`stream_many` are pipelined: chunk k+1 is read, preprocessed and dispatched (JAX's async dispatch)
+before chunk k's outputs are copied to the host, so the host work overlaps the device step.
 """
 from __future__ import annotations
 
 import dataclasses
 import time
-from typing import Iterable, Iterator
+from typing import Iterable, Iterator, Sequence
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
+from stac_jax import api
 from stac_jax.attention import AttentionImpl
 from stac_jax.checkpoint import Model
-from stac_jax.config import CacheConfig, CameraCacheMode, as_enum
+from stac_jax.config import CacheConfig, CameraCacheMode
 from stac_jax.io import preprocess_frame
-from stac_jax.step import StreamShape, make_policy, make_step
+from stac_jax.step import DTYPES, TRACES, StreamCache, cache_device_bytes
 
-DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
-
-# Jitted steps shared by every Session with the same static configuration, so a new stream of the same shape
-# (the next sequence of an evaluation, say) does not compile again. Key -> (jitted step, [trace count]).
+# Jitted steps shared by every wrapper, per mesh (None: unsharded), so a new stream of the same spec (the next
+# sequence of an evaluation, say) does not compile again.
 _STEP_CACHE: dict = {}
 
 
@@ -32,16 +32,19 @@ def clear_step_cache() -> None:
     _STEP_CACHE.clear()
 
 
-def _shared_step(model_cfg, cache_cfg, policy, shape, dtype, camera_mode, attention):
-    key = (model_cfg, cache_cfg, shape, jnp.dtype(dtype).name, camera_mode, attention)
+def _jitted_step(cache: StreamCache):
+    mesh = api.mesh_of(cache)
+    key = None if mesh is None else (mesh.devices.tobytes(), mesh.axis_names)
     if key not in _STEP_CACHE:
-        counter = [0]
+        def fresh_step(params, cache, frames, frame_valid):  # a new function: jit caches per function
+            return api.step(params, cache, frames, frame_valid)
 
-        def count():
-            counter[0] += 1
-
-        _STEP_CACHE[key] = (make_step(model_cfg, policy, shape, dtype, camera_mode, on_trace=count,
-                                       attention=attention), counter)
+        if mesh is None:
+            fn = jax.jit(fresh_step, donate_argnums=(1,))
+        else:  # keep the new cache on the old cache's shardings, outputs split by stream
+            rows = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(api.STREAMS))
+            fn = jax.jit(fresh_step, donate_argnums=(1,), out_shardings=(rows, api.cache_shardings(cache, mesh)))
+        _STEP_CACHE[key] = fn
     return _STEP_CACHE[key]
 
 
@@ -77,17 +80,25 @@ def _check_frame(frame) -> np.ndarray:
     return arr
 
 
-class Session:
-    """Streaming reconstruction of one video (batch 1) with a fixed-capacity cache."""
+@dataclasses.dataclass
+class _Chunk:
+    """One host chunk: what the step gets and what the results need."""
 
-    def __init__(self, model: Model, cache: CacheConfig | None = None, chunk_size: int | None = None,
-                 camera_cache: str | CameraCacheMode = "per_iteration", dtype: str = "float32",
-                 preprocess_mode: str = "crop", attention: str | AttentionImpl = "auto"):
+    frames: np.ndarray  # [B, T, H, W, 3] float32 (zeros where invalid)
+    valid: np.ndarray  # [B, T] bool, valid frames first
+    images: list  # per stream: its valid frames as the model sees them
+    first: list  # per stream: index of its first frame in this chunk
+
+
+class _Engine:
+    """B streams' cache and the shared compiled step; `dispatch` is asynchronous, `collect` copies to the host."""
+
+    def __init__(self, model: Model, cache, chunk_size, camera_cache, dtype, preprocess_mode, attention, devices):
         if not isinstance(model, Model):
             raise TypeError("model must be a stac_jax.Model (use stac_jax.load)")
         if dtype not in DTYPES:
             raise ValueError(f"dtype must be one of {sorted(DTYPES)}, got {dtype!r}")
-        self.cache_config = cache if cache is not None else CacheConfig.full()
+        self.cache_config = cache if cache is not None else CacheConfig.stac()
         if not isinstance(self.cache_config, CacheConfig):
             raise TypeError(f"cache must be a stac_jax.CacheConfig (e.g. CacheConfig.stac()), got {cache!r}; "
                             "CacheConfig.parse('window:8') reads the command-line form")
@@ -97,101 +108,221 @@ class Session:
             raise ValueError("chunk_size must be >= 1")
         if preprocess_mode not in ("crop", "pad"):
             raise ValueError(f"preprocess_mode must be 'crop' or 'pad', got {preprocess_mode!r}")
-        self.model = model
-        self.chunk_size = int(chunk_size)
-        self.camera_mode = as_enum(CameraCacheMode, camera_cache)
-        self.dtype = DTYPES[dtype]
-        self.preprocess_mode = preprocess_mode
-        self.attention = as_enum(AttentionImpl, attention)
-        self.policy = make_policy(model.config, self.cache_config, self.camera_mode, self.dtype)
-        self.policy.check_chunk(self.chunk_size)
-        self.traces = 0  # how many times this session's calls traced (= compiled) a step
+        self.model, self.chunk_size, self.dtype, self.preprocess_mode = model, int(chunk_size), dtype, preprocess_mode
+        self.devices = api.resolve_devices(devices)
+        # validate the rest (camera mode, attention, chunk against the window) before any frame arrives
+        self.spec_args = dict(dtype=dtype, camera_cache=camera_cache, attention=attention)
+        probe = api.make_spec(model, self.cache_config, batch=1, chunk=self.chunk_size, height=model.config.patch_size,
+                              width=model.config.patch_size, **self.spec_args)
+        self.policy = api.policy_for(probe)
+        self.camera_mode = probe.camera_mode
+        self.traces = 0  # steps this engine's calls traced (= compiled)
+        self.cache: StreamCache | None = None
+        self.hw: tuple[int, int] | None = None
+        self.seen: list[int] = []  # per stream: frames taken (host counter)
+
+    def _start(self, streams: int, hw):
+        n = 1 if self.devices is None else len(self.devices)
+        batch = -(-streams // n) * n  # streams padded to a multiple of the devices (the extra rows stay masked)
+        self.cache = api.init_cache(self.model, self.cache_config, batch=batch, chunk=self.chunk_size,
+                                    height=hw[0], width=hw[1], devices=self.devices, **self.spec_args)
+        self.params = api.replicate(jax.tree.map(jax.numpy.asarray, self.model.params), self.cache)
+        self.hw, self.seen = hw, [0] * streams
+
+    def check_capacity(self, taken: int, label: str = ""):
+        cap = self.policy.capacity_frames()
+        if cap is not None and taken + 1 > cap:
+            raise ValueError(f"{label}the full cache holds {cap} frames and frame {taken} would exceed it; use "
+                             "CacheConfig.full(max_frames=...) with a larger capacity, or a window/stac cache")
+
+    def prepare(self, frame, label: str = "") -> np.ndarray:
+        img = preprocess_frame(_check_frame(frame), self.preprocess_mode)
+        if self.hw is not None and img.shape[:2] != self.hw:
+            raise ValueError(f"{label}frame size changed mid-stream: {img.shape[:2]} after {self.hw} "
+                             "(start a new Session for a new size)")
+        return img
+
+    def chunk(self, images: list[list[np.ndarray]]) -> _Chunk:
+        """Per-stream lists of at most T prepared frames -> a padded, masked chunk."""
+        if self.cache is None:
+            self._start(len(images), next(im for ims in images for im in ims).shape[:2])
+        b, t = self.cache.spec.shape.batch, self.chunk_size
+        frames = np.zeros((b, t) + self.hw + (3,), np.float32)
+        valid = np.zeros((b, t), bool)
+        for i, ims in enumerate(images):
+            if ims:
+                frames[i, : len(ims)] = np.stack(ims)
+                valid[i, : len(ims)] = True
+        first = list(self.seen)
+        self.seen = [s + len(ims) for s, ims in zip(self.seen, images)]
+        return _Chunk(frames, valid, images, first)
+
+    def dispatch(self, chunk: _Chunk):
+        """Start the step on the device (returns at once); -> (chunk, device outputs, start time)."""
+        fn = _jitted_step(self.cache)
+        spec = self.cache.spec
+        before = TRACES[spec]
+        start = time.perf_counter()
+        out, self.cache = fn(self.params, self.cache, api.shard_streams(chunk.frames, self.cache),
+                             api.shard_streams(chunk.valid, self.cache))
+        self.traces += TRACES[spec] - before
+        return chunk, out, start
+
+    def collect(self, pending) -> list[list[FrameResult]]:
+        """Wait for a dispatched step and convert its outputs: per stream, its valid frames' results."""
+        chunk, out, start = pending
+        out = jax.tree.map(np.asarray, out)  # blocks until the step is done
+        step_ms = (time.perf_counter() - start) * 1000.0
+        device_bytes = cache_device_bytes(self.cache) // self.cache.spec.shape.batch
+        results = []
+        for i, ims in enumerate(chunk.images):
+            stats = {k: np.asarray(v)[i].item() for k, v in out.stats.items()}
+            stats.update(self.policy.memory_stats(self.cache, stats))
+            stats.setdefault("kv_bytes_total", stats["kv_bytes"])
+            stats.setdefault("device_bytes", device_bytes)
+            stats.update(step_ms=step_ms, frames_in_step=len(ims))
+            results.append([FrameResult(
+                index=chunk.first[i] + j, depth=out.depth[i, j], depth_conf=out.depth_conf[i, j],
+                world_points=out.world_points[i, j], world_points_conf=out.world_points_conf[i, j],
+                pose_enc=out.pose_enc[i, j], extrinsic=out.extrinsic[i, j], intrinsic=out.intrinsic[i, j],
+                image=im, stats=dict(stats)) for j, im in enumerate(ims)])
+        return results
+
+
+class Session:
+    """Streaming reconstruction of one video with a fixed-capacity cache (default `CacheConfig.stac()`).
+
+    `push(frame)` buffers frames until a chunk is full, runs the step, and returns that chunk's results (numpy,
+    on the host); `flush()` runs a partial last chunk in the same compiled step, its missing frames masked.
+    """
+
+    def __init__(self, model: Model, cache: CacheConfig | None = None, chunk_size: int | None = None,
+                 camera_cache: str | CameraCacheMode = "per_iteration", dtype: str = "float32",
+                 preprocess_mode: str = "crop", attention: str | AttentionImpl = "auto"):
+        self._engine = _Engine(model, cache, chunk_size, camera_cache, dtype, preprocess_mode, attention, None)
+        self.model, self.cache_config = model, self._engine.cache_config
+        self.chunk_size, self.policy = self._engine.chunk_size, self._engine.policy
+        self.camera_mode, self.preprocess_mode = self._engine.camera_mode, preprocess_mode
         self._pending: list[np.ndarray] = []
-        self._hw: tuple[int, int] | None = None
-        self._cache = None
         self._next_index = 0
-        self._params = jax.tree.map(lambda x: jnp.asarray(x), model.params)
 
     # -- public ----------------------------------------------------------------------------------------------
     def push(self, frame) -> list[FrameResult]:
         """Add one [H, W, 3] frame; returns the results completed by it (a whole chunk, or nothing)."""
-        cap = self.policy.capacity_frames()
-        if cap is not None and self._next_index + len(self._pending) + 1 > cap:
-            raise ValueError(f"the full cache holds {cap} frames and frame {self._next_index + len(self._pending)} "
-                             "would exceed it; use CacheConfig.full(max_frames=...) with a larger capacity, "
-                             "or a window/stac cache")
-        img = preprocess_frame(_check_frame(frame), self.preprocess_mode)
-        if self._hw is None:
-            self._hw = img.shape[:2]
-        elif img.shape[:2] != self._hw:
-            raise ValueError(f"frame size changed mid-stream: {img.shape[:2]} after {self._hw} "
+        self._engine.check_capacity(self._next_index + len(self._pending))
+        img = self._engine.prepare(frame)
+        if self._engine.hw is None and self._pending and img.shape[:2] != self._pending[0].shape[:2]:
+            raise ValueError(f"frame size changed mid-stream: {img.shape[:2]} after {self._pending[0].shape[:2]} "
                              "(start a new Session for a new size)")
         self._pending.append(img)
-        if len(self._pending) == self.chunk_size:
-            return self._run()
-        return []
+        return self._run() if len(self._pending) == self.chunk_size else []
 
     def flush(self) -> list[FrameResult]:
-        """Run the buffered frames of a partial last chunk."""
+        """Run the buffered frames of a partial last chunk (masked to the chunk length: no new compilation)."""
         return self._run() if self._pending else []
+
+    @property
+    def traces(self) -> int:
+        """How many times this session's calls traced (= compiled) a step."""
+        return self._engine.traces
 
     @property
     def frames_seen(self) -> int:
         return self._next_index
 
     @property
-    def cache(self):
+    def cache(self) -> StreamCache | None:
         """The current cache pytree (read-only use)."""
-        return self._cache
+        return self._engine.cache
 
     # -- internals -------------------------------------------------------------------------------------------
-    def _step_for(self, t: int):
-        return _shared_step(self.model.config, self.cache_config, self.policy, StreamShape(1, t, *self._hw),
-                            self.dtype, self.camera_mode, self.attention)
-
     def _run(self) -> list[FrameResult]:
-        frames = np.stack(self._pending)[None]  # [1, T, H, W, 3]
-        t = frames.shape[1]  # capacity was checked frame by frame in push()
-        if self._cache is None:
-            cache = self.policy.init(StreamShape(1, self.chunk_size, *self._hw))
-            # the step donates the cache: every leaf must own its buffer (init may share zero arrays)
-            self._cache = jax.tree.map(lambda x: jnp.array(x, copy=True), cache)
-        step, counter = self._step_for(t)
-        before = counter[0]
-        start = time.perf_counter()
-        out, self._cache = step(self._params, self._cache, jnp.asarray(frames))
-        out = jax.tree.map(np.asarray, out)  # blocks until the step is done
-        step_ms = (time.perf_counter() - start) * 1000.0
-        self.traces += counter[0] - before
-        stats = {k: (v.item() if np.ndim(v) == 0 else v) for k, v in out.stats.items()}
-        stats.update(self.policy.memory_stats(self._cache, stats))
-        stats["step_ms"] = step_ms
-        stats["frames_in_step"] = t
-        results = []
-        for j in range(t):
-            results.append(FrameResult(
-                index=self._next_index + j, depth=out.depth[0, j], depth_conf=out.depth_conf[0, j],
-                world_points=out.world_points[0, j], world_points_conf=out.world_points_conf[0, j],
-                pose_enc=out.pose_enc[0, j], extrinsic=out.extrinsic[0, j], intrinsic=out.intrinsic[0, j],
-                image=self._pending[j], stats=dict(stats)))
-        self._next_index += t
+        engine = self._engine
+        results = engine.collect(engine.dispatch(engine.chunk([self._pending])))[0]
+        self._next_index += len(self._pending)
         self._pending = []
         return results
 
 
+def stream_many(sources: Sequence[Iterable], model: Model, cache: CacheConfig | None = None,
+                chunk_size: int | None = None, camera_cache: str | CameraCacheMode = "per_iteration",
+                dtype: str = "float32", preprocess_mode: str = "crop", attention: str | AttentionImpl = "auto",
+                devices=None, overlap: bool = True) -> Iterator[tuple[int, FrameResult]]:
+    """Stream B iterables of [H, W, 3] frames (same frame size) together, B streams per step; yields
+    `(stream, FrameResult)` pairs, chunk by chunk. A stream that ends stops updating its cache (masked).
+
+    `devices` shards the streams over devices (None: one device; an int n; "all"; a device list).
+    `overlap=True` reads, preprocesses and dispatches chunk k+1 before copying chunk k's outputs (frames are
+    pulled up to two chunks ahead of the results); `overlap=False` is the synchronous loop (for comparison).
+    Arguments are checked when `stream_many` is called.
+    """
+    sources = list(sources)
+    if not sources:
+        raise ValueError("stream_many needs at least one frame source")
+    engine = _Engine(model, cache, chunk_size, camera_cache, dtype, preprocess_mode, attention, devices)
+    iters = [iter(s) for s in sources]
+    return _pipeline(engine, iters, overlap, multi=True)
+
+
+def _pull(engine: _Engine, iters: list, live: list[bool], multi: bool):
+    """Up to T prepared frames from each live source -> a chunk, or None when every source is done."""
+    taken = [[] for _ in iters]
+    for i, it in enumerate(iters):
+        label = f"stream {i}: " if multi else ""
+        while live[i] and len(taken[i]) < engine.chunk_size:
+            try:
+                frame = next(it)
+            except StopIteration:
+                live[i] = False
+                break
+            engine.check_capacity((engine.seen[i] if engine.seen else 0) + len(taken[i]), label)
+            img = engine.prepare(frame, label)
+            first = next((im for ims in taken for im in ims), None)
+            if first is not None and img.shape[:2] != first.shape[:2]:
+                raise ValueError(f"{label}frame size {img.shape[:2]} differs from {first.shape[:2]}: all streams "
+                                 "of one run have the same frame size")
+            taken[i].append(img)
+    return engine.chunk(taken) if any(taken) else None
+
+
+def _pipeline(engine: _Engine, iters: list, overlap: bool, multi: bool):
+    live = [True] * len(iters)
+
+    def results(pending):
+        for i, rs in enumerate(engine.collect(pending)):
+            for r in rs:
+                yield (i, r) if multi else r
+
+    pending = None
+    while True:
+        try:
+            chunk = _pull(engine, iters, live, multi)  # overlaps the device's work on the pending chunk
+        except Exception:
+            if pending is not None:
+                yield from results(pending)  # what was computed is delivered before the error
+            raise
+        if chunk is None:
+            break
+        nxt = engine.dispatch(chunk)
+        if pending is not None:
+            yield from results(pending)
+        pending = nxt
+        if not overlap:
+            yield from results(pending)
+            pending = None
+    if pending is not None:
+        yield from results(pending)
+
+
 def stream(frames: Iterable, model: Model, cache: CacheConfig | None = None, chunk_size: int | None = None,
            camera_cache: str | CameraCacheMode = "per_iteration", dtype: str = "float32",
-           preprocess_mode: str = "crop", attention: str | AttentionImpl = "auto") -> Iterator[FrameResult]:
-    """Lazily stream an iterable of [H, W, 3] frames through a `Session`, yielding one `FrameResult` per frame.
+           preprocess_mode: str = "crop", attention: str | AttentionImpl = "auto",
+           overlap: bool = True) -> Iterator[FrameResult]:
+    """Lazily stream an iterable of [H, W, 3] frames (default cache `CacheConfig.stac()`), yielding one
+    `FrameResult` per frame. Pipelined like `stream_many` (frames are pulled up to two chunks ahead).
 
-    Arguments are checked when `stream` is called; frames are pulled one chunk at a time. `chunk_size=None` means
-    the policy's default: 4 frames for STAC (the paper's setting), 1 (plain causal streaming) otherwise.
+    Arguments are checked when `stream` is called. `chunk_size=None` means the policy's default: 4 frames for
+    STAC (the paper's setting), 1 (plain causal streaming) otherwise.
     """
-    session = Session(model, cache, chunk_size, camera_cache, dtype, preprocess_mode, attention)
-
-    def results():
-        for frame in frames:
-            yield from session.push(frame)
-        yield from session.flush()
-
-    return results()
+    engine = _Engine(model, cache, chunk_size, camera_cache, dtype, preprocess_mode, attention, None)
+    return _pipeline(engine, [iter(frames)], overlap, multi=False)

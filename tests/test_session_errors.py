@@ -100,19 +100,17 @@ class _Recorder:
 
 @pytest.mark.parametrize("chunk", [1, 4])
 def test_stream_is_lazy_and_a_full_cache_overflow_is_a_clear_error(s3r_model, frames, chunk):
-    """9 frames into `full(max_frames=8)`: results come one chunk at a time, then frame 9 is refused."""
+    """9 frames into `full(max_frames=8)`: frames are pulled one chunk ahead of the step whose results are being
+    delivered (pipelining), the results of computed chunks all arrive, then frame 9 is refused."""
     source = _Recorder(list(frames) + [frames[0]])
     it = stac_jax.stream(iter(source), s3r_model, cache=CacheConfig.full(max_frames=8), chunk_size=chunk)
     assert source.pulled == 0  # nothing happens before the first next()
-    first = next(it)
-    assert first.index == 0 and source.pulled == chunk
-    rest = [next(it) for _ in range(chunk - 1)]  # the rest of the first chunk needs no new frame
-    assert [r.index for r in rest] == list(range(1, chunk)) and source.pulled == chunk
-    nxt = next(it)
-    assert nxt.index == chunk and source.pulled == 2 * chunk
-    later = [next(it) for _ in range(8 - chunk - 1)]
-    assert [r.index for r in later] == list(range(chunk + 1, 8)) and source.pulled == 8
-    # frame index 8 is the 9th frame: it is refused as it arrives, before anything runs
+    for i in range(8):
+        r = next(it)
+        assert r.index == i
+        # chunk k's results come after chunk k+1 was read and dispatched; frame 8 (the 9th) is read, refused,
+        # and the error waits until the computed frames are delivered
+        assert source.pulled == min(9, (i // chunk + 2) * chunk), (i, source.pulled)
     with pytest.raises(ValueError, match=r"full cache holds 8 frames and frame 8 would exceed it.*max_frames"):
         next(it)
     assert source.pulled == 9

@@ -1,4 +1,4 @@
-"""Streaming behaviour: one compilation per stream shape, cache memory growth, bfloat16, chunking."""
+"""Streaming behaviour: one compilation per stream shape (partial chunks masked), cache memory growth, bfloat16, chunking."""
 from __future__ import annotations
 
 import numpy as np
@@ -34,7 +34,7 @@ def test_step_compiles_once_over_12_frames(s3r_model, s3r_ref, cache):
     assert len({r.stats["kv_bytes_allocated"] for r in results}) == 1
 
 
-def test_chunked_stream_compiles_once_and_tail_once(s3r_model, s3r_ref):
+def test_chunked_stream_and_its_partial_tail_compile_once(s3r_model, s3r_ref):
     clear_step_cache()
     session = stac_jax.Session(s3r_model, cache=stac_jax.CacheConfig.full(12), chunk_size=4)
     results = []
@@ -43,8 +43,10 @@ def test_chunked_stream_compiles_once_and_tail_once(s3r_model, s3r_ref):
     assert len(results) == 8 and session.traces == 1
     results += session.flush()
     assert [r.index for r in results] == list(range(10))
-    assert session.traces == 2  # the partial last chunk (2 frames) is one more shape
-    # a second stream of the same shape and configuration reuses both compiled steps
+    assert session.traces == 1  # the partial last chunk (2 frames) runs in the same step, 2 frames masked
+    assert [r.stats["frames_in_step"] for r in results] == [4] * 8 + [2] * 2
+    assert results[-1].stats["frames_seen"] == 10
+    # a second stream of the same shape and configuration reuses the compiled step
     again = stac_jax.Session(s3r_model, cache=stac_jax.CacheConfig.full(12), chunk_size=4)
     more = []
     for frame in long_stream(s3r_ref, 10):

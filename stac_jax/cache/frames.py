@@ -2,7 +2,8 @@
 
 A cache of `slots` frame slots: `full` maps frame f to slot f; `window(n)` keeps frame 0 in slot 0 and frames
 f ≥ 1 in the ring slot 1 + (f − 1) mod n, so frame 0 plus the last n frames stay cached. Attention order is
-irrelevant (softmax is permutation invariant), so a ring needs no shifting.
+irrelevant (softmax is permutation invariant), so a ring needs no shifting. Every stream of the batch has its own
+slots; frames marked invalid (padding of a partial chunk, a finished stream) write nothing.
 """
 from __future__ import annotations
 
@@ -48,29 +49,52 @@ def init_camera_slots(iters, layers, batch, entries, heads, head_dim, dtype=jnp.
                        jnp.full((iters, batch, entries), NEG_INF, jnp.float32))
 
 
-def write_frames(cache: KVSlots, k_new, v_new, slots, tokens: int) -> KVSlots:
-    """Write a chunk's tokens. k_new [L, B, T*P, H, D]; slots [T] int32 (distinct)."""
-    idx = (slots[:, None] * tokens + jnp.arange(tokens)[None, :]).reshape(-1)  # [T*P]
-    return KVSlots(cache.k.at[:, :, idx].set(k_new.astype(cache.k.dtype)),
-                   cache.v.at[:, :, idx].set(v_new.astype(cache.v.dtype)),
-                   cache.bias.at[:, :, :, idx].set(0.0))
+def per_stream(slots, valid, batch: int):
+    """slots [T] or [B, T] int32 and valid [B, T] bool or None -> ([B, T] slots, [B, T] valid)."""
+    slots = jnp.broadcast_to(slots, (batch,) + slots.shape[-1:])
+    valid = jnp.ones(slots.shape, bool) if valid is None else jnp.broadcast_to(valid, slots.shape)
+    return slots, valid
 
 
-def write_camera(cache: CameraSlots, k_new, v_new, slots, shared: bool) -> CameraSlots:
-    """k_new [It, Lc, B, T, Hc, Dc]; per_iteration writes iteration i to cache i at the frame's slot; shared
-    writes all It entries of a frame to cache 0 at slot * It + i."""
+def _entry_index(slots, valid, per_slot: int, capacity: int):
+    """[B, T] slots -> [B, T*per_slot] entry indices, slot-major; invalid frames -> `capacity` (dropped)."""
+    idx = slots[..., None] * per_slot + jnp.arange(per_slot)  # [B, T, per_slot]
+    idx = jnp.where(valid[..., None], idx, capacity)
+    return idx.reshape(slots.shape[0], -1)
+
+
+def write_frames(cache: KVSlots, k_new, v_new, slots, tokens: int, valid=None) -> KVSlots:
+    """Write a chunk's tokens. k_new [L, B, T*P, H, D]; slots [B, T] (or [T]) int32, distinct per stream;
+    valid [B, T] bool: invalid frames write nothing."""
+    b, c = cache.k.shape[1], cache.k.shape[2]
+    slots, valid = per_stream(slots, valid, b)
+    idx = _entry_index(slots, valid, tokens, c)  # [B, T*P]
+    rows = jnp.arange(b)[:, None]
+    return KVSlots(cache.k.at[:, rows, idx].set(k_new.astype(cache.k.dtype), mode="drop"),
+                   cache.v.at[:, rows, idx].set(v_new.astype(cache.v.dtype), mode="drop"),
+                   cache.bias.at[:, rows, :, idx].set(0.0, mode="drop"))
+
+
+def write_camera(cache: CameraSlots, k_new, v_new, slots, shared: bool, valid=None) -> CameraSlots:
+    """k_new [It, Lc, B, T, Hc, Dc]; slots [B, T] (or [T]); valid [B, T] (invalid frames write nothing).
+    per_iteration writes iteration i to cache i at the frame's slot; shared writes all It entries of a frame
+    to cache 0 at slot * It + i."""
+    b, cc = cache.k.shape[2], cache.k.shape[3]
+    slots, valid = per_stream(slots, valid, b)
+    rows = jnp.arange(b)[:, None]
     if not shared:
-        return CameraSlots(cache.k.at[:, :, :, slots].set(k_new.astype(cache.k.dtype)),
-                           cache.v.at[:, :, :, slots].set(v_new.astype(cache.v.dtype)),
-                           cache.bias.at[:, :, slots].set(0.0))
+        idx = jnp.where(valid, slots, cc)  # [B, T]
+        return CameraSlots(cache.k.at[:, :, rows, idx].set(k_new.astype(cache.k.dtype), mode="drop"),
+                           cache.v.at[:, :, rows, idx].set(v_new.astype(cache.v.dtype), mode="drop"),
+                           cache.bias.at[:, rows, idx].set(0.0, mode="drop"))
     it = k_new.shape[0]
-    idx = (slots[:, None] * it + jnp.arange(it)[None, :]).reshape(-1)  # [T*It], frame-major
+    idx = _entry_index(slots, valid, it, cc)  # [B, T*It], frame-major
 
     def flat(x):  # [It, Lc, B, T, Hc, Dc] -> [Lc, B, T*It, Hc, Dc]
         x = jnp.moveaxis(x, 0, 3)
         return x.reshape(x.shape[:2] + (-1,) + x.shape[4:])
 
-    k0 = cache.k[0].at[:, :, idx].set(flat(k_new).astype(cache.k.dtype))
-    v0 = cache.v[0].at[:, :, idx].set(flat(v_new).astype(cache.v.dtype))
-    b0 = cache.bias[0].at[:, idx].set(0.0)
+    k0 = cache.k[0].at[:, rows, idx].set(flat(k_new).astype(cache.k.dtype), mode="drop")
+    v0 = cache.v[0].at[:, rows, idx].set(flat(v_new).astype(cache.v.dtype), mode="drop")
+    b0 = cache.bias[0].at[rows, idx].set(0.0, mode="drop")
     return CameraSlots(k0[None], v0[None], b0[None])

@@ -106,22 +106,43 @@ class StacPolicy:
             store=store,
             rng=jax.random.split(jax.random.PRNGKey(o.seed), b),
         )
-        return StreamCache(agg, cam, jnp.zeros((), jnp.int32), extra)
+        return StreamCache(agg, cam, jnp.zeros((b,), jnp.int32), extra)
 
     # -- update ------------------------------------------------------------------------------------------------
-    def update(self, cache, out, frame_idx, shape):
+    def update(self, cache, out, frame_idx, frame_valid=None, shape=None):
+        # SHIM (helper A's worktree, replaced by helper S's masked update at merge): accepts the new interface
+        # (frame_idx [B, T], frame_valid [B, T]) and the old call update(cache, out, frame_idx [T], shape).
+        # frame_valid is honoured only for whole streams: a stream with no valid frame keeps its cache; a
+        # partially valid chunk still updates as if every frame were valid.
+        if shape is None:
+            frame_valid, shape = None, frame_valid
+        b = cache.agg.k.shape[1]
+        frame_idx = jnp.broadcast_to(frame_idx, (b,) + frame_idx.shape[-1:])
         p, s, k, r = self.sizes(shape.height, shape.width)
         pts, conf = jax.vmap(lambda a, c: patch_points(a, c, self.m.patch_size))(out.world_points,
                                                                                  out.world_points_conf)
-        one = jax.vmap(self._update_one, in_axes=(1, 1, 1, 0, 1, 1, 1, 0, 0, None),
+        one = jax.vmap(self._update_one, in_axes=(1, 1, 1, 0, 1, 1, 1, 0, 0, 0),
                        out_axes=(1, 1, 1, 0, 0))
         ext = cache.extra
         agg_k, agg_v, agg_bias, ext, stats = one(cache.agg.k, cache.agg.v, cache.agg.bias, ext, out.agg_k,
                                                  out.agg_v, out.agg_colsum, pts, conf, frame_idx)
         slots = fr.frame_slot(frame_idx, self.o.camera_frames)
-        cam = fr.write_camera(cache.cam, out.cam_k, out.cam_v, slots, self.shared)
-        stats = jax.tree.map(lambda x: x[0], stats)  # report batch element 0
-        return cache._replace(agg=fr.KVSlots(agg_k, agg_v, agg_bias), cam=cam, extra=ext), stats
+        cam = fr.write_camera(cache.cam, out.cam_k, out.cam_v, slots, self.shared, frame_valid)
+        new = cache._replace(agg=fr.KVSlots(agg_k, agg_v, agg_bias), cam=cam, extra=ext)
+        if frame_valid is not None:  # SHIM: a stream with no valid frame keeps its old state
+            from stac_jax.step import batch_axes
+
+            live = jnp.any(frame_valid, axis=1)  # [B]
+
+            def keep(n, o, axis):
+                shape_b = [1] * n.ndim
+                shape_b[axis] = b
+                return jnp.where(live.reshape(shape_b), n, o)
+
+            axes = batch_axes(cache) if cache.spec is not None else None
+            if axes is not None:
+                new = jax.tree.map(keep, new, cache, axes)
+        return new, stats  # per-stream stats [B]
 
     def _update_one(self, kc, vc, bias, ext: StacState, k_new, v_new, colsum, pts, conf, frame_idx):
         """One stream. kc/vc [L, C, H, D], bias [L, H, C], k_new/v_new [L, N, H, D], colsum [L, H, C + N],
