@@ -44,6 +44,12 @@ def colsum_of(ids, step, l, h):
     return (x - np.floor(x)).astype(np.float32)
 
 
+def stream0(result):
+    """(cache, per-stream [B] stats) -> (cache, stream 0's stats) (helper A's worktree: stats became [B])."""
+    cache, stats = result
+    return cache, jax.tree.map(lambda x: x[0], stats)
+
+
 def make_out(policy_cache, frame0, t, step, rng, fixed_point=None, fixed_keys=False):
     """Synthetic ModelOut for a chunk of t frames starting at frame0 (optionally every point at `fixed_point`,
     and the same keys/values every step)."""
@@ -125,7 +131,7 @@ def test_temporal_cache_matches_reference_without_spatial_cache(chunk):
     cache = policy.init(shape)
     s, k = 4, int(round(1.6 * P))
     ref = TemporalReference(s, k, 0.9)
-    update = jax.jit(lambda c, o, fi: policy.update(c, o, fi, shape))
+    update = jax.jit(lambda c, o, fi: stream0(policy.update(c, o, fi, shape)))
     rng = np.random.default_rng(0)
     for step, frame0 in enumerate(range(0, 24, chunk)):
         out = make_out(cache, frame0, chunk, step, rng)
@@ -156,7 +162,7 @@ def test_evicted_tokens_are_conserved_in_the_voxel_store():
     policy = StacPolicy(CFG, stac_jax.CacheConfig.stac(**opts), CameraCacheMode.PER_ITERATION, jnp.float32)
     shape = StreamShape(1, 2, HH, WW)
     cache = policy.init(shape)
-    update = jax.jit(lambda c, o, fi: policy.update(c, o, fi, shape))
+    update = jax.jit(lambda c, o, fi: stream0(policy.update(c, o, fi, shape)))
     rng = np.random.default_rng(1)
     k = int(round(0.4 * P))
     evicted_patch_tokens = np.zeros((L, H))
@@ -202,7 +208,7 @@ def _run_policy(opts, steps, chunk, **make_kw):
     policy = StacPolicy(CFG, stac_jax.CacheConfig.stac(**opts), CameraCacheMode.PER_ITERATION, jnp.float32)
     shape = StreamShape(1, chunk, HH, WW)
     cache = policy.init(shape)
-    update = jax.jit(lambda c, o, fi: policy.update(c, o, fi, shape))
+    update = jax.jit(lambda c, o, fi: stream0(policy.update(c, o, fi, shape)))
     rng = np.random.default_rng(3)
     history = []
     for step in range(steps):

@@ -1,0 +1,126 @@
+"""Frames per second for B streams advancing together in one compiled step, and the gain of the pipelined
+(asynchronous) host loop over the synchronous one, measured side by side in one run.
+
+    python bench/multi_stream.py                       # tiny bundled model + a mid-size random model (C=256, L=8)
+    python bench/multi_stream.py --models tiny --batches 1 2 4 8 --frames 24 --cache window:4
+
+For each model and each B in --batches, `stac_jax.stream_many` streams B videos of --frames uint8 frames each
+(the bundled sample frames, cycled; stream i rolled by i pixels so the videos differ) with chunk --chunk. A first
+pass compiles and warms up; then the timed passes alternate `overlap=True` (chunk k+1 read, preprocessed and
+dispatched before chunk k's outputs are copied to the host) and `overlap=False` (dispatch, wait, convert, read),
+--repeats times each, so both see the same machine load. frames/s = B * frames / wall time of one pass (median).
+
+Prints a table and writes JSON to bench/out/multi_stream.json.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import platform
+import statistics
+import sys
+import time
+
+import numpy as np
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import jax  # noqa: E402
+
+import stac_jax  # noqa: E402
+from stac_jax.checkpoint import Model, param_shapes  # noqa: E402
+from stac_jax.cli import DEMO_CHECKPOINT, DEMO_FRAMES  # noqa: E402
+from stac_jax.io import list_images, read_rgb  # noqa: E402
+
+OUT = ROOT / "bench" / "out"
+MID = stac_jax.ModelConfig(embed_dim=256, depth=8, num_heads=4, enc_depth=4, enc_heads=4, dpt_features=64,
+                           dpt_out_channels=(32, 64, 128, 128), dpt_layers=(1, 3, 5, 7), cam_trunk_depth=2,
+                           cam_heads=4)
+
+
+def random_model(cfg: stac_jax.ModelConfig, seed: int = 0) -> Model:
+    """Random weights (N(0, 0.02); norm scales 1) of the right shapes: enough to time a forward pass."""
+    rng = np.random.default_rng(seed)
+
+    def leaf(path, s):
+        if jax.tree_util.keystr(path).endswith("['scale']"):
+            return np.ones(s.shape, np.float32)
+        return (0.02 * rng.standard_normal(s.shape)).astype(np.float32)
+
+    return Model(jax.tree_util.tree_map_with_path(leaf, param_shapes(cfg)), cfg)
+
+
+def videos(b: int, n: int, height: int, width: int) -> list[list[np.ndarray]]:
+    from PIL import Image
+
+    base = []
+    for path in list_images(DEMO_FRAMES):
+        img = read_rgb(path)
+        if img.shape[:2] != (height, width):
+            img = np.asarray(Image.fromarray(img).resize((width, height), Image.Resampling.BICUBIC))
+        base.append(img)
+    return [[np.roll(base[f % len(base)], i, axis=1) for f in range(n)] for i in range(b)]
+
+
+def one_pass(model, vids, cache, chunk, overlap) -> float:
+    start = time.perf_counter()
+    count = sum(1 for _ in stac_jax.stream_many(vids, model, cache=cache, chunk_size=chunk, overlap=overlap))
+    wall = time.perf_counter() - start
+    assert count == sum(len(v) for v in vids)
+    return wall
+
+
+def bench_model(name, model, args) -> list[dict]:
+    cache = stac_jax.CacheConfig.parse(args.cache, max_frames=args.frames)
+    rows = []
+    for b in args.batches:
+        vids = videos(b, args.frames, args.height, args.width)
+        t0 = time.perf_counter()
+        one_pass(model, [v[: args.chunk] for v in vids], cache, args.chunk, True)  # compile + warm up
+        compile_s = time.perf_counter() - t0
+        walls = {True: [], False: []}
+        for _ in range(args.repeats):
+            for overlap in (True, False):
+                walls[overlap].append(one_pass(model, vids, cache, args.chunk, overlap))
+        fa, fs = (b * args.frames / statistics.median(walls[o]) for o in (True, False))
+        rows.append(dict(model=name, batch=b, fps_async=fa, fps_sync=fs, async_gain=fa / fs, compile_s=compile_s,
+                         walls_async=walls[True], walls_sync=walls[False]))
+        print(f"{name:5s} B={b:2d}  async {fa:7.1f} fr/s  sync {fs:7.1f} fr/s  gain {fa / fs:5.2f}x  "
+              f"(compile+warm-up {compile_s:5.1f} s)", flush=True)
+    base = rows[0]["fps_async"]
+    for r in rows:
+        r["speedup_vs_b1"] = r["fps_async"] / base
+    return rows
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--models", nargs="+", default=["tiny", "mid"], choices=["tiny", "mid"])
+    p.add_argument("--batches", nargs="+", type=int, default=[1, 2, 4, 8])
+    p.add_argument("--frames", type=int, default=16, help="frames per stream")
+    p.add_argument("--chunk", type=int, default=4)
+    p.add_argument("--cache", default="stac", help="full | window:N | stac (default stac)")
+    p.add_argument("--height", type=int, default=56)
+    p.add_argument("--width", type=int, default=70)
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--out", default=str(OUT / "multi_stream.json"))
+    args = p.parse_args(argv)
+    models = {"tiny": lambda: stac_jax.load(DEMO_CHECKPOINT), "mid": lambda: random_model(MID)}
+    rows = []
+    for name in args.models:
+        rows += bench_model(name, models[name](), args)
+    print("\nmodel  B  fr/s(async)  xB=1  async/sync")
+    for r in rows:
+        print(f"{r['model']:5s} {r['batch']:2d}  {r['fps_async']:10.1f}  {r['speedup_vs_b1']:4.2f}  {r['async_gain']:5.2f}")
+    meta = dict(machine=platform.platform(), cpus=os.cpu_count(), jax=jax.__version__, backend=jax.default_backend(),
+                load_avg=os.getloadavg(), args=vars(args), date=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()))
+    pathlib.Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    pathlib.Path(args.out).write_text(json.dumps(dict(meta=meta, rows=rows), indent=1))
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
