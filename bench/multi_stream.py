@@ -32,8 +32,8 @@ import jax  # noqa: E402
 
 import stac_jax  # noqa: E402
 from stac_jax.checkpoint import Model, param_shapes  # noqa: E402
-from stac_jax.cli import DEMO_CHECKPOINT, DEMO_FRAMES  # noqa: E402
-from stac_jax.io import list_images, read_rgb  # noqa: E402
+from bench.stream_latency import make_frames  # noqa: E402
+from stac_jax.cli import DEMO_CHECKPOINT  # noqa: E402
 
 OUT = ROOT / "bench" / "out"
 MID = stac_jax.ModelConfig(embed_dim=256, depth=8, num_heads=4, enc_depth=4, enc_heads=4, dpt_features=64,
@@ -54,15 +54,9 @@ def random_model(cfg: stac_jax.ModelConfig, seed: int = 0) -> Model:
 
 
 def videos(b: int, n: int, height: int, width: int) -> list[list[np.ndarray]]:
-    from PIL import Image
-
-    base = []
-    for path in list_images(DEMO_FRAMES):
-        img = read_rgb(path)
-        if img.shape[:2] != (height, width):
-            img = np.asarray(Image.fromarray(img).resize((width, height), Image.Resampling.BICUBIC))
-        base.append(img)
-    return [[np.roll(base[f % len(base)], i, axis=1) for f in range(n)] for i in range(b)]
+    """b different videos of n uint8 frames (stream i: the sample frames rolled by i pixels)."""
+    frames = make_frames(n, height, width)
+    return [[np.roll(f, i, axis=1) for f in frames] for i in range(b)]
 
 
 def one_pass(model, vids, cache, chunk, overlap) -> float:

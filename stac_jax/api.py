@@ -41,10 +41,8 @@ from stac_jax.step import DTYPES, StepOut, StreamCache, StreamShape, StreamSpec,
 STREAMS = "streams"  # the mesh axis the streams are sharded over
 
 
-def make_spec(model: Model, cache_config: CacheConfig | None, *, batch: int, chunk: int, height: int, width: int,
-              dtype: str = "float32", camera_cache: str | CameraCacheMode = "per_iteration",
-              attention: str | AttentionImpl = "auto") -> StreamSpec:
-    """Check the arguments and build the static spec of a cache (default cache: `CacheConfig.stac()`)."""
+def check_config(model: Model, cache_config: CacheConfig | None, dtype: str) -> CacheConfig:
+    """Type-check the model, the cache config (None: `CacheConfig.stac()`, the default) and the dtype."""
     if not isinstance(model, Model):
         raise TypeError("model must be a stac_jax.Model (use stac_jax.load)")
     cache_config = CacheConfig.stac() if cache_config is None else cache_config
@@ -53,6 +51,14 @@ def make_spec(model: Model, cache_config: CacheConfig | None, *, batch: int, chu
                         "CacheConfig.parse('window:8') reads the command-line form")
     if dtype not in DTYPES:
         raise ValueError(f"dtype must be one of {sorted(DTYPES)}, got {dtype!r}")
+    return cache_config
+
+
+def make_spec(model: Model, cache_config: CacheConfig | None, *, batch: int, chunk: int, height: int, width: int,
+              dtype: str = "float32", camera_cache: str | CameraCacheMode = "per_iteration",
+              attention: str | AttentionImpl = "auto") -> StreamSpec:
+    """Check the arguments and build the static spec of a cache."""
+    cache_config = check_config(model, cache_config, dtype)
     for name, v in (("batch", batch), ("chunk", chunk)):
         if int(v) < 1:
             raise ValueError(f"{name} must be >= 1, got {v}")

@@ -20,7 +20,7 @@ from stac_jax.attention import AttentionImpl
 from stac_jax.checkpoint import Model
 from stac_jax.config import CacheConfig, CameraCacheMode
 from stac_jax.io import preprocess_frame
-from stac_jax.step import DTYPES, TRACES, StreamCache, cache_device_bytes
+from stac_jax.step import TRACES, StreamCache, cache_device_bytes
 
 # Jitted steps shared by every wrapper, per mesh (None: unsharded), so a new stream of the same spec (the next
 # sequence of an evaluation, say) does not compile again.
@@ -94,14 +94,7 @@ class _Engine:
     """B streams' cache and the shared compiled step; `dispatch` is asynchronous, `collect` copies to the host."""
 
     def __init__(self, model: Model, cache, chunk_size, camera_cache, dtype, preprocess_mode, attention, devices):
-        if not isinstance(model, Model):
-            raise TypeError("model must be a stac_jax.Model (use stac_jax.load)")
-        if dtype not in DTYPES:
-            raise ValueError(f"dtype must be one of {sorted(DTYPES)}, got {dtype!r}")
-        self.cache_config = cache if cache is not None else CacheConfig.stac()
-        if not isinstance(self.cache_config, CacheConfig):
-            raise TypeError(f"cache must be a stac_jax.CacheConfig (e.g. CacheConfig.stac()), got {cache!r}; "
-                            "CacheConfig.parse('window:8') reads the command-line form")
+        self.cache_config = api.check_config(model, cache, dtype)
         if chunk_size is None:
             chunk_size = self.cache_config.default_chunk_size()
         if int(chunk_size) < 1:

@@ -192,7 +192,7 @@ def make_step(model_cfg: ModelConfig, policy, shape: StreamShape, dtype, camera_
               return_layers: bool = False, on_trace: Callable[[], None] | None = None,
               attention: AttentionImpl = AttentionImpl.AUTO):
     """A jitted step over a policy's bare cache (`policy.init(shape)`): fn(params, cache, frames, frame_valid)."""
-    spec = StreamSpec(model_cfg, policy_config(policy, model_cfg), shape, jnp.dtype(dtype).name, camera_mode,
+    spec = StreamSpec(model_cfg, policy_config(policy), shape, jnp.dtype(dtype).name, camera_mode,
                       attention)
 
     def step(params, cache: StreamCache, frames, frame_valid=None):
@@ -203,7 +203,7 @@ def make_step(model_cfg: ModelConfig, policy, shape: StreamShape, dtype, camera_
     return jax.jit(step, donate_argnums=(1,))  # the old cache is consumed: updates happen in place
 
 
-def policy_config(policy, model_cfg) -> CacheConfig | None:
+def policy_config(policy) -> CacheConfig | None:
     """The CacheConfig a policy was built from (None if it does not say)."""
     return getattr(policy, "c", None) or getattr(policy, "cache_config", None)
 
