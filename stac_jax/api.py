@@ -27,8 +27,9 @@ process builds its own streams' rows of the frames with `jax.make_array_from_pro
 """
 from __future__ import annotations
 
+import functools
+
 import jax
-import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
@@ -95,15 +96,22 @@ def init_cache(model: Model, cache_config: CacheConfig | None = None, *, batch: 
     """An empty cache for B streams of [T, H, W] chunks. `devices` shards the streams (see `resolve_devices`)."""
     spec = make_spec(model, cache_config, batch=batch, chunk=chunk, height=height, width=width, dtype=dtype,
                      camera_cache=camera_cache, attention=attention)
-    cache = policy_for(spec).init(spec.shape)._replace(spec=spec)
-    # the step donates the cache: every leaf must own its buffer (init may share zero arrays)
-    cache = jax.tree.map(lambda x: jnp.array(x, copy=True), cache)
     devs = resolve_devices(devices)
-    if devs is None:
-        return cache
-    if batch % len(devs):
+    if devs is not None and batch % len(devs):
         raise ValueError(f"batch {batch} is not a multiple of the {len(devs)} devices it is sharded over")
-    return jax.device_put(cache, cache_shardings(cache, Mesh(np.asarray(devs), (STREAMS,))))
+    return _initializer(spec, None if devs is None else Mesh(np.asarray(devs), (STREAMS,)))()
+
+
+@functools.lru_cache(maxsize=64)
+def _initializer(spec: StreamSpec, mesh: Mesh | None):
+    """A jitted, argument-free cache constructor: one dispatch, every leaf its own buffer (the step donates the
+    cache), created already sharded when a mesh is given."""
+    def init():
+        return policy_for(spec).init(spec.shape)._replace(spec=spec)
+
+    if mesh is None:
+        return jax.jit(init)
+    return jax.jit(init, out_shardings=cache_shardings(jax.eval_shape(init), mesh))
 
 
 def step(model_or_params, cache: StreamCache, frames, frame_valid=None, *,
