@@ -8,7 +8,7 @@ For each model and each B in --batches, `stac_jax.stream_many` streams B videos 
 (the bundled sample frames, cycled; stream i rolled by i pixels so the videos differ) with chunk --chunk. A first
 pass compiles and warms up; then the timed passes alternate `overlap=True` (chunk k+1 read, preprocessed and
 dispatched before chunk k's outputs are copied to the host) and `overlap=False` (dispatch, wait, convert, read),
---repeats times each, so both see the same machine load. frames/s = B * frames / wall time of one pass (median).
+over every B inside each of --repeats rounds, so all configurations see the same machine load. frames/s = B * frames / wall time of one pass (median).
 
 Prints a table and writes JSON to bench/out/multi_stream.json.
 """
@@ -68,25 +68,28 @@ def one_pass(model, vids, cache, chunk, overlap) -> float:
 
 
 def bench_model(name, model, args) -> list[dict]:
+    """Compile every B first, then time the passes interleaved (B and overlap vary inside each repeat), so every
+    configuration sees the same machine load."""
     cache = stac_jax.CacheConfig.parse(args.cache, max_frames=args.frames)
+    vids, compile_s = {}, {}
+    for b in args.batches:
+        vids[b] = videos(b, args.frames, args.height, args.width)
+        t0 = time.perf_counter()
+        one_pass(model, [v[: args.chunk] for v in vids[b]], cache, args.chunk, True)  # compile + warm up
+        compile_s[b] = time.perf_counter() - t0
+    walls = {(b, o): [] for b in args.batches for o in (True, False)}
+    for _ in range(args.repeats):
+        for b in args.batches:
+            for overlap in (True, False):
+                walls[b, overlap].append(one_pass(model, vids[b], cache, args.chunk, overlap))
     rows = []
     for b in args.batches:
-        vids = videos(b, args.frames, args.height, args.width)
-        t0 = time.perf_counter()
-        one_pass(model, [v[: args.chunk] for v in vids], cache, args.chunk, True)  # compile + warm up
-        compile_s = time.perf_counter() - t0
-        walls = {True: [], False: []}
-        for _ in range(args.repeats):
-            for overlap in (True, False):
-                walls[overlap].append(one_pass(model, vids, cache, args.chunk, overlap))
-        fa, fs = (b * args.frames / statistics.median(walls[o]) for o in (True, False))
-        rows.append(dict(model=name, batch=b, fps_async=fa, fps_sync=fs, async_gain=fa / fs, compile_s=compile_s,
-                         walls_async=walls[True], walls_sync=walls[False]))
-        print(f"{name:5s} B={b:2d}  async {fa:7.1f} fr/s  sync {fs:7.1f} fr/s  gain {fa / fs:5.2f}x  "
-              f"(compile+warm-up {compile_s:5.1f} s)", flush=True)
-    base = rows[0]["fps_async"]
+        fa, fs = (b * args.frames / statistics.median(walls[b, o]) for o in (True, False))
+        rows.append(dict(model=name, cache=args.cache, batch=b, fps_async=fa, fps_sync=fs, async_gain=fa / fs,
+                         compile_s=compile_s[b], walls_async=walls[b, True], walls_sync=walls[b, False]))
     for r in rows:
-        r["speedup_vs_b1"] = r["fps_async"] / base
+        r["speedup_vs_b1"] = r["fps_async"] / rows[0]["fps_async"]
+        r["speedup_vs_b1_sync"] = r["fps_sync"] / rows[0]["fps_sync"]
     return rows
 
 
@@ -106,9 +109,10 @@ def main(argv=None):
     rows = []
     for name in args.models:
         rows += bench_model(name, models[name](), args)
-    print("\nmodel  B  fr/s(async)  xB=1  async/sync")
+    print("\nmodel cache     B  fr/s async  fr/s sync  xB=1 (async, sync)  async/sync")
     for r in rows:
-        print(f"{r['model']:5s} {r['batch']:2d}  {r['fps_async']:10.1f}  {r['speedup_vs_b1']:4.2f}  {r['async_gain']:5.2f}")
+        print(f"{r['model']:5s} {r['cache']:8s} {r['batch']:2d}  {r['fps_async']:10.1f} {r['fps_sync']:10.1f}  "
+              f"{r['speedup_vs_b1']:5.2f} {r['speedup_vs_b1_sync']:5.2f}  {r['async_gain']:10.2f}")
     meta = dict(machine=platform.platform(), cpus=os.cpu_count(), jax=jax.__version__, backend=jax.default_backend(),
                 load_avg=os.getloadavg(), args=vars(args), date=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()))
     pathlib.Path(args.out).parent.mkdir(parents=True, exist_ok=True)
