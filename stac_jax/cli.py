@@ -1,4 +1,4 @@
-"""`stac-jax` command line: reconstruct | eval."""
+"""`stac-jax` command line: reconstruct | view | eval."""
 from __future__ import annotations
 
 import argparse
@@ -10,44 +10,87 @@ DEMO_FRAMES = os.path.join(ASSETS, "sample_frames")
 DEMO_CHECKPOINT = os.path.join(ASSETS, "tiny_stream3r")
 
 
+def _version() -> str:
+    try:
+        from importlib.metadata import PackageNotFoundError, version
+
+        return version("stac-jax")
+    except PackageNotFoundError:  # not installed (run from a checkout)
+        from stac_jax import __version__
+
+        return __version__
+
+
 def _add_reconstruct(sub):
-    p = sub.add_parser("reconstruct", help="stream a folder of images into points, trajectory and depths")
-    p.add_argument("images_dir", nargs="?", default=DEMO_FRAMES, help="folder of images (default: bundled sample)")
+    p = sub.add_parser("reconstruct", help="stream images or a video into points, cameras, depths and a preview")
+    p.add_argument("inputs", nargs="*", default=[DEMO_FRAMES],
+                   help="a folder of images, a glob ('frames/*.jpg'), image files, or one video file "
+                        "(default: the bundled sample frames)")
     p.add_argument("--checkpoint", default=DEMO_CHECKPOINT,
                    help="converted checkpoint directory (default: the bundled tiny random model)")
-    p.add_argument("--out", required=True, help="output directory")
-    p.add_argument("--cache", default="full", help="full | window:N | stac (default full)")
-    p.add_argument("--max-frames", type=int, default=None, help="capacity of the full cache (default: #images)")
+    p.add_argument("--out", required=True, help="output folder (written atomically)")
+    p.add_argument("--cache", default="stac", help="stac | window:N | full (default stac: bounded memory)")
+    p.add_argument("--start", type=int, default=0, help="first frame (index into the sorted images / the video)")
+    p.add_argument("--stride", type=int, default=1, help="use every N-th frame")
+    p.add_argument("--max-frames", type=int, default=None, help="use at most this many frames")
     p.add_argument("--chunk-size", type=int, default=None, help="frames per step (default: 4 for stac, else 1)")
     p.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
-    p.add_argument("--conf-percentile", type=float, default=50.0, help="keep points above this confidence percentile")
+    p.add_argument("--conf-percentile", type=float, default=50.0,
+                   help="per frame, keep points above this confidence percentile, in [0, 100)")
+    p.add_argument("--max-points", type=int, default=2_000_000,
+                   help="bound of points.ply: the voxel grid coarsens to stay under it (bounded host memory)")
     p.add_argument("--mode", default="crop", choices=["crop", "pad"], help="preprocessing of non-/14 sizes")
-    p.add_argument("--force", action="store_true", help="write into a non-empty output directory")
+    p.add_argument("--checkpoint-every", type=int, default=64,
+                   help="frames between resume checkpoints (at chunk boundaries)")
+    p.add_argument("--force", action="store_true", help="replace existing results (or an interrupted run) whole")
+    p.add_argument("--resume", action="store_true", help="continue an interrupted run of the same --out")
     p.add_argument("--no-progress", action="store_true")
 
 
-def _run_reconstruct(args) -> int:
-    from stac_jax.config import CacheConfig
-    from stac_jax.io import list_images
-    from stac_jax.reconstruct import reconstruct
+def _add_view(sub):
+    p = sub.add_parser("view", help="serve a reconstruction in the browser (viser)")
+    p.add_argument("out", help="a folder written by `stac-jax reconstruct`")
+    p.add_argument("--port", type=int, default=8080)
+    p.add_argument("--max-points", type=int, default=500_000, help="points sent to the browser")
 
-    n = len(list_images(args.images_dir))
-    cache = CacheConfig.parse(args.cache, max_frames=args.max_frames or max(n, 1))
-    stats = reconstruct(args.images_dir, args.checkpoint, args.out, cache, chunk_size=args.chunk_size,
-                        dtype=args.dtype, conf_percentile=args.conf_percentile, mode=args.mode, force=args.force,
-                        progress=not args.no_progress)
+
+def _run_reconstruct(args) -> int:
+    from stac_jax.reconstruct import JobOptions, reconstruct
+
+    inputs = args.inputs[0] if len(args.inputs) == 1 else args.inputs
+    options = JobOptions(cache=args.cache, chunk_size=args.chunk_size, dtype=args.dtype,
+                         conf_percentile=args.conf_percentile, mode=args.mode, max_voxels=args.max_points,
+                         checkpoint_every=args.checkpoint_every)
+    try:
+        stats = reconstruct(inputs, args.checkpoint, args.out, options, start=args.start, stride=args.stride,
+                            max_frames=args.max_frames, force=args.force, resume=args.resume,
+                            progress=not args.no_progress)
+    except KeyboardInterrupt:
+        print(f"interrupted: continue with the same command and --resume (or start again with --force)",
+              file=sys.stderr)
+        return 130
     print(f"wrote {args.out}: {stats['frames']} frames, {stats['points_written']} points, "
-          f"{stats['fps']:.2f} frames/s (points.ply, trajectory.txt, depth/, stats.json)")
+          f"{stats['fps']:.2f} frames/s (points.ply, trajectory.txt, sparse/0/, scene.glb, preview.png, "
+          "frames/, stats.json)")
     if os.path.abspath(args.checkpoint) == os.path.abspath(DEMO_CHECKPOINT):
         print("note: the bundled model is a tiny RANDOM model, so the geometry is meaningless; convert the released "
               "checkpoint (see README) for real reconstructions")
     return 0
 
 
+def _run_view(args) -> int:
+    from stac_jax.viewer import serve
+
+    serve(args.out, port=args.port, max_points=args.max_points)
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="stac-jax", description="STAC streaming 3D reconstruction in JAX")
+    ap.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
     sub = ap.add_subparsers(dest="command", required=True)
     _add_reconstruct(sub)
+    _add_view(sub)
     try:
         from stac_jax.eval.harness import add_eval_subparser, run_eval_cli
     except ImportError:
@@ -58,9 +101,11 @@ def main(argv=None) -> int:
     try:
         if args.command == "reconstruct":
             return _run_reconstruct(args)
+        if args.command == "view":
+            return _run_view(args)
         if args.command == "eval" and run_eval_cli is not None:
             return int(run_eval_cli(args) or 0)
-    except (ValueError, TypeError, FileExistsError, FileNotFoundError) as e:
+    except (ValueError, TypeError, OSError) as e:  # one clean line for every bad input or path
         print(f"error: {e}", file=sys.stderr)
         return 2
     ap.error(f"unknown command {args.command}")

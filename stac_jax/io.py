@@ -8,6 +8,7 @@ import numpy as np
 
 TARGET = 518
 PATCH = 14
+IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".webp")
 
 
 def _pil():
@@ -112,9 +113,9 @@ def list_images(directory: str | os.PathLike) -> list[str]:
     """Sorted image files (png/jpg/jpeg/bmp/webp) in a directory."""
     directory = os.fspath(directory)
     if not os.path.isdir(directory):
-        raise ValueError(f"not a directory: {directory}")
-    exts = (".png", ".jpg", ".jpeg", ".bmp", ".webp")
-    files = sorted(os.path.join(directory, f) for f in os.listdir(directory) if f.lower().endswith(exts))
+        raise ValueError(f"input not found: {directory}" if not os.path.exists(directory)
+                         else f"not a directory: {directory}")
+    files = sorted(os.path.join(directory, f) for f in os.listdir(directory) if f.lower().endswith(IMAGE_EXTS))
     if not files:
         raise ValueError(f"no images (png/jpg/jpeg/bmp/webp) in {directory}")
     return files

@@ -1,8 +1,18 @@
-"""The main job: stream a folder of images and write a point cloud, a trajectory, depths and stats."""
+"""The main job: stream a folder, glob, file list or video into standard 3D formats and a picture.
+
+Everything is checked before the first step (options, every input, the output path, the checkpoint, the cache's
+memory); results go into a temporary folder renamed on success (`export/outdir.py`). Per frame the job writes
+`frames/NNNNNN.npz` and adds the confident points to a bounded voxel accumulator; at the end it writes
+`points.ply`, `trajectory.txt` (TUM, camera-to-world), `sparse/0/*.txt` (COLMAP), `scene.glb`, `preview.png` and
+`stats.json`. Every `checkpoint_every` frames (at a chunk boundary) the session, the accumulator and the
+progress are checkpointed into the temporary folder, so `resume=True` continues a killed run bit for bit.
+"""
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
+import shutil
 import sys
 import time
 
@@ -10,64 +20,181 @@ import numpy as np
 
 from stac_jax.checkpoint import load
 from stac_jax.config import CacheConfig
-from stac_jax.io import list_images, read_rgb, write_ply, write_tum
+from stac_jax.export.colmap import write_colmap
+from stac_jax.export.frames import read_cameras, read_frame, write_frame
+from stac_jax.export.outdir import OutputDir
+from stac_jax.export.points import PointAccumulator
+from stac_jax.export.preview import write_preview
+from stac_jax.export.scene import write_glb
+from stac_jax.inputs import open_source
+from stac_jax.io import write_ply, write_tum
+from stac_jax.memcheck import check_cache_fits
 from stac_jax.model.geometry import camera_to_world
-from stac_jax.session import stream
+from stac_jax.resume import ResumeError
+from stac_jax.session import Session
+from stac_jax.step import StreamShape
+
+RESUME_DIR = "_resume"  # inside the partial folder: session/, points.npz, job.json
+PREVIEW_FRAMES = 4
 
 
-def _progress(iterable, total, desc):
+@dataclasses.dataclass(frozen=True)
+class JobOptions:
+    """The options a run's results depend on (a resumed run must use the same)."""
+
+    cache: str = "stac"  # full | window:N | stac
+    chunk_size: int | None = None
+    dtype: str = "float32"
+    conf_percentile: float = 50.0
+    mode: str = "crop"
+    max_voxels: int = 2_000_000
+    checkpoint_every: int = 64  # frames between resume checkpoints (rounded up to a chunk boundary)
+
+    def check(self) -> None:
+        """Refuse bad values before any work (messages in command-line terms)."""
+        if not 0.0 <= self.conf_percentile < 100.0:
+            raise ValueError(f"--conf-percentile must be in [0, 100), got {self.conf_percentile:g}")
+        if self.chunk_size is not None and self.chunk_size < 1:
+            raise ValueError(f"--chunk-size must be >= 1, got {self.chunk_size}")
+        if self.max_voxels < 1:
+            raise ValueError(f"--max-points must be >= 1, got {self.max_voxels}")
+        if self.checkpoint_every < 1:
+            raise ValueError(f"--checkpoint-every must be >= 1, got {self.checkpoint_every}")
+        if self.dtype not in ("float32", "bfloat16"):
+            raise ValueError(f"--dtype must be float32 or bfloat16, got {self.dtype!r}")
+
+
+def _progress(iterable, total, desc, initial=0):
     try:
         from tqdm import tqdm
 
-        return tqdm(iterable, total=total, desc=desc, unit="frame", file=sys.stderr)
+        return tqdm(iterable, total=total, initial=initial, desc=desc, unit="frame", file=sys.stderr)
     except ImportError:  # pragma: no cover
         return iterable
 
 
-def _frames(paths):
-    """Lazily read images as uint8 RGB; the session keeps multiple-of-14 sizes and preprocesses the rest."""
-    for p in paths:
-        yield read_rgb(p)
-
-
-def reconstruct(images_dir, checkpoint, out_dir, cache: CacheConfig, *, chunk_size=None, dtype="float32",
-                conf_percentile=50.0, max_points=2_000_000, mode="crop", force=False, progress=True) -> dict:
-    """Run streaming reconstruction; returns the stats dict also written to `stats.json`."""
-    paths = list_images(images_dir)
-    if os.path.exists(out_dir) and os.listdir(out_dir) and not force:
-        raise FileExistsError(f"output directory {out_dir} is not empty; pass --force to write into it")
+def reconstruct(inputs, checkpoint, out_dir, options: JobOptions = JobOptions(), *, start: int = 0,
+                stride: int = 1, max_frames: int | None = None, force: bool = False, resume: bool = False,
+                progress: bool = True) -> dict:
+    """Run the job; returns the stats dict also written to `stats.json`. `inputs`: a folder, a glob, an image or
+    video file, or a list of image files."""
+    options.check()
+    out = OutputDir(out_dir, force=force, resume=resume)
+    out.check()
+    source = open_source(inputs, start=start, stride=stride, max_frames=max_frames, mode=options.mode)
+    cache = CacheConfig.parse(options.cache, max_frames=len(source))
     model = load(checkpoint)
-    os.makedirs(os.path.join(out_dir, "depth"), exist_ok=True)
-    pts_all, col_all, conf_all, c2w, steps = [], [], [], [], []
-    start = time.perf_counter()
-    it = stream(_frames(paths), model, cache=cache, chunk_size=chunk_size, dtype=dtype, preprocess_mode=mode)
+    session = Session(model, cache, options.chunk_size, dtype=options.dtype, preprocess_mode=options.mode)
+    check_cache_fits(session.policy, StreamShape(1, session.chunk_size, source.height, source.width))
+    job = {"inputs": list(source.files), "frame_ids": list(source.frame_ids), "checkpoint": os.path.abspath(
+        os.fspath(checkpoint)), **dataclasses.asdict(options)}
+    job.pop("checkpoint_every")
+    root = out.begin()
+    try:
+        stats = _run(root, source, session, job, options, resume, progress)
+        stats["checkpoint"], stats["inputs"] = os.fspath(checkpoint), _describe(inputs)
+        with open(os.path.join(root, "stats.json"), "w") as f:
+            json.dump(stats, f, indent=1)
+        shutil.rmtree(os.path.join(root, RESUME_DIR), ignore_errors=True)
+        out.commit()
+    except Exception:
+        if not resume:
+            out.abort()  # a failed run leaves nothing (a failed resume keeps what it resumed from)
+        raise
+    return stats
+
+
+def _describe(inputs) -> str | list[str]:
+    return os.fspath(inputs) if isinstance(inputs, (str, os.PathLike)) else [os.fspath(p) for p in inputs]
+
+
+def _restore(root, session, job, acc_opts) -> PointAccumulator:
+    ckpt = os.path.join(root, RESUME_DIR)
+    if not os.path.isdir(ckpt):  # killed before the first checkpoint: start over in the same folder
+        return PointAccumulator(*acc_opts)
+    with open(os.path.join(ckpt, "job.json")) as f:
+        saved = json.load(f)
+    for key, value in job.items():
+        if saved.get(key) != value:
+            raise ResumeError(f"--resume: the interrupted run used {key} = {saved.get(key)!r}, this one "
+                              f"{value!r}; rerun with the same options, or --force to start again")
+    session.restore(os.path.join(ckpt, "session"))
+    with np.load(os.path.join(ckpt, "points.npz")) as z:
+        return PointAccumulator.from_state(z)
+
+
+def _save(root, session, acc, job) -> None:
+    """Checkpoint session + accumulator + job atomically (a new folder swapped in)."""
+    ckpt = os.path.join(root, RESUME_DIR)
+    new = ckpt + ".new"
+    shutil.rmtree(new, ignore_errors=True)
+    os.makedirs(new)
+    session.save(os.path.join(new, "session"))
+    np.savez(os.path.join(new, "points.npz"), **acc.state())
+    with open(os.path.join(new, "job.json"), "w") as f:
+        json.dump(job, f, indent=1)
+    old = ckpt + ".old"
+    if os.path.exists(ckpt):
+        os.rename(ckpt, old)
+    os.rename(new, ckpt)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def _run(root, source, session, job, options: JobOptions, resume: bool, progress: bool) -> dict:
+    frames_dir = os.path.join(root, "frames")
+    os.makedirs(frames_dir, exist_ok=True)
+    acc_opts = (options.max_voxels, 0.0, options.conf_percentile)
+    acc = _restore(root, session, job, acc_opts) if resume else PointAccumulator(*acc_opts)
+    done = session.frames_seen
+    steps, last, since_save = [], {}, 0
+    begin = time.perf_counter()
+
+    def consume(results):
+        nonlocal last
+        for r in results:
+            write_frame(frames_dir, r)
+            acc.add(r.world_points, r.image, r.world_points_conf)
+            steps.append(r.stats["step_ms"])
+            last = r.stats
+
+    frames = source.iter_from(done)
     if progress:
-        it = _progress(it, len(paths), "reconstruct")
-    last = {}
-    for r in it:
-        np.save(os.path.join(out_dir, "depth", f"{r.index:06d}.npy"), r.depth.astype(np.float32))
-        pts_all.append(r.world_points.reshape(-1, 3))
-        col_all.append(r.image.reshape(-1, 3))
-        conf_all.append(r.world_points_conf.reshape(-1))
-        c2w.append(camera_to_world(r.extrinsic))
-        steps.append(r.stats["step_ms"])
-        last = r.stats
-    elapsed = time.perf_counter() - start
-    pts, cols, conf = np.concatenate(pts_all), np.concatenate(col_all), np.concatenate(conf_all)
-    keep = conf >= np.percentile(conf, conf_percentile)  # confident points only
-    keep &= np.all(np.isfinite(pts), axis=-1)
-    idx = np.flatnonzero(keep)
-    if len(idx) > max_points:
-        idx = np.random.default_rng(0).choice(idx, max_points, replace=False)
-    write_ply(os.path.join(out_dir, "points.ply"), pts[idx], cols[idx])
-    write_tum(os.path.join(out_dir, "trajectory.txt"), range(len(c2w)), np.stack(c2w))
-    stats = {
-        "frames": len(c2w), "images_dir": os.fspath(images_dir), "checkpoint": os.fspath(checkpoint),
-        "cache": cache.policy.value, "chunk_size": chunk_size or cache.default_chunk_size(), "dtype": dtype, "points_written": int(len(idx)),
-        "conf_percentile": conf_percentile, "seconds": elapsed, "fps": len(c2w) / elapsed,
-        "step_ms_mean": float(np.mean(steps)), "step_ms_median": float(np.median(steps)),
+        frames = _progress(frames, len(source), "reconstruct", initial=done)
+    for frame in frames:
+        results = session.push(frame)
+        consume(results)
+        since_save += len(results)
+        if results and since_save >= options.checkpoint_every and session.frames_seen < len(source):
+            _save(root, session, acc, job)
+            since_save = 0
+    consume(session.flush())
+    elapsed = time.perf_counter() - begin
+    n = session.frames_seen
+    _write_exports(root, frames_dir, n, acc, (source.height, source.width))
+    return {
+        "frames": n, "frames_resumed": done, "height": source.height, "width": source.width,
+        "cache": session.cache_config.policy.value, "chunk_size": session.chunk_size, "dtype": options.dtype,
+        "points_written": len(acc.keys), "voxel_size": acc.voxel, "conf_percentile": options.conf_percentile,
+        "seconds": elapsed, "fps": (n - done) / elapsed if elapsed > 0 else 0.0,
+        "step_ms_mean": float(np.mean(steps)) if steps else 0.0,
+        "step_ms_median": float(np.median(steps)) if steps else 0.0,
         "last_step": {k: v for k, v in last.items() if np.isscalar(v)},
     }
-    with open(os.path.join(out_dir, "stats.json"), "w") as f:
-        json.dump(stats, f, indent=1)
-    return stats
+
+
+def _write_exports(root, frames_dir, n: int, acc: PointAccumulator, hw: tuple[int, int]) -> None:
+    ext, intr = read_cameras(frames_dir, n)
+    c2w = camera_to_world(ext)  # [N, 4, 4]
+    pts, cols = acc.points()
+    write_ply(os.path.join(root, "points.ply"), pts, cols)
+    write_tum(os.path.join(root, "trajectory.txt"), range(n), c2w)
+    names = [f"{i:06d}" for i in range(n)]
+    write_colmap(os.path.join(root, "sparse", "0"), names, ext, intr, hw, pts, cols)
+    extent = float(np.max(np.ptp(pts, axis=0))) if len(pts) > 1 else 1.0
+    write_glb(os.path.join(root, "scene.glb"), pts, cols, ext, intr, hw, frustum_depth=0.05 * extent)
+    shown = sorted({int(round(i)) for i in np.linspace(0, n - 1, min(PREVIEW_FRAMES, n))})
+    strip = []
+    for i in shown:
+        f = read_frame(frames_dir, i)
+        strip.append((f["image"], f["depth"]))
+    write_preview(os.path.join(root, "preview.png"), pts, cols, c2w[:, :3, 3], strip)

@@ -17,7 +17,9 @@ import numpy as np
 from stac_jax.attention import AttentionImpl
 from stac_jax.checkpoint import Model
 from stac_jax.config import CacheConfig, CameraCacheMode, as_enum
+from stac_jax.inputs import as_frames
 from stac_jax.io import preprocess_frame
+from stac_jax.memcheck import check_cache_fits
 from stac_jax.step import StreamShape, make_policy, make_step
 
 DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
@@ -135,6 +137,19 @@ class Session:
         """Run the buffered frames of a partial last chunk."""
         return self._run() if self._pending else []
 
+    def save(self, path) -> None:
+        """Write the cache and counters to `path` at a chunk boundary (orbax, atomic): `stac_jax.resume`."""
+        from stac_jax.resume import save_session
+
+        save_session(self, path)
+
+    def restore(self, path) -> "Session":
+        """Continue from a `save()`d checkpoint of the same model/cache/frame size (refused by name otherwise)."""
+        from stac_jax.resume import restore_session
+
+        restore_session(self, path)
+        return self
+
     @property
     def frames_seen(self) -> int:
         return self._next_index
@@ -153,6 +168,7 @@ class Session:
         frames = np.stack(self._pending)[None]  # [1, T, H, W, 3]
         t = frames.shape[1]  # capacity was checked frame by frame in push()
         if self._cache is None:
+            check_cache_fits(self.policy, StreamShape(1, self.chunk_size, *self._hw))
             cache = self.policy.init(StreamShape(1, self.chunk_size, *self._hw))
             # the step donates the cache: every leaf must own its buffer (init may share zero arrays)
             self._cache = jax.tree.map(lambda x: jnp.array(x, copy=True), cache)
@@ -188,6 +204,8 @@ def stream(frames: Iterable, model: Model, cache: CacheConfig | None = None, chu
     the policy's default: 4 frames for STAC (the paper's setting), 1 (plain causal streaming) otherwise.
     """
     session = Session(model, cache, chunk_size, camera_cache, dtype, preprocess_mode, attention)
+
+    frames = as_frames(frames)  # paths, load_images output and frame arrays too
 
     def results():
         for frame in frames:

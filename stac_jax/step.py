@@ -87,7 +87,8 @@ class FramePolicy:
         """Bytes of aggregator K and V held (occupied slots) and allocated."""
         m = self.m
         per_token = m.depth * m.num_heads * m.head_dim * 2 * jnp.dtype(self.dtype).itemsize
-        return {"kv_bytes": int(stats["cached_tokens"]) * per_token,
+        kv_bytes = int(stats["cached_tokens"]) * per_token
+        return {"kv_bytes": kv_bytes, "kv_bytes_total": kv_bytes,
                 "kv_bytes_allocated": int(cache.agg.k.shape[2]) * per_token}
 
     def update(self, cache: StreamCache, out, frame_idx, shape: StreamShape) -> tuple[StreamCache, dict]:
