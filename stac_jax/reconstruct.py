@@ -30,7 +30,7 @@ from stac_jax.inputs import open_source
 from stac_jax.io import write_ply, write_tum
 from stac_jax.memcheck import check_cache_fits
 from stac_jax.model.geometry import camera_to_world
-from stac_jax.resume import ResumeError
+from stac_jax.resume import ResumeError, check_frame_size
 from stac_jax.session import Session
 from stac_jax.step import StreamShape
 
@@ -108,7 +108,7 @@ def _describe(inputs) -> str | list[str]:
     return os.fspath(inputs) if isinstance(inputs, (str, os.PathLike)) else [os.fspath(p) for p in inputs]
 
 
-def _restore(root, session, job, acc_opts) -> PointAccumulator:
+def _restore(root, session, job, acc_opts, hw) -> PointAccumulator:
     ckpt = os.path.join(root, RESUME_DIR)
     if not os.path.isdir(ckpt):  # killed before the first checkpoint: start over in the same folder
         return PointAccumulator(*acc_opts)
@@ -118,6 +118,7 @@ def _restore(root, session, job, acc_opts) -> PointAccumulator:
         if saved.get(key) != value:
             raise ResumeError(f"--resume: the interrupted run used {key} = {saved.get(key)!r}, this one "
                               f"{value!r}; rerun with the same options, or --force to start again")
+    check_frame_size(os.path.join(ckpt, "session"), hw)
     session.restore(os.path.join(ckpt, "session"))
     with np.load(os.path.join(ckpt, "points.npz")) as z:
         return PointAccumulator.from_state(z)
@@ -144,7 +145,8 @@ def _run(root, source, session, job, options: JobOptions, resume: bool, progress
     frames_dir = os.path.join(root, "frames")
     os.makedirs(frames_dir, exist_ok=True)
     acc_opts = (options.max_voxels, 0.0, options.conf_percentile)
-    acc = _restore(root, session, job, acc_opts) if resume else PointAccumulator(*acc_opts)
+    hw = (source.height, source.width)
+    acc = _restore(root, session, job, acc_opts, hw) if resume else PointAccumulator(*acc_opts)
     done = session.frames_seen
     steps, last, since_save = [], {}, 0
     begin = time.perf_counter()
@@ -170,7 +172,7 @@ def _run(root, source, session, job, options: JobOptions, resume: bool, progress
     consume(session.flush())
     elapsed = time.perf_counter() - begin
     n = session.frames_seen
-    _write_exports(root, frames_dir, n, acc, (source.height, source.width))
+    _write_exports(root, frames_dir, n, acc, hw)
     return {
         "frames": n, "frames_resumed": done, "height": source.height, "width": source.width,
         "cache": session.cache_config.policy.value, "chunk_size": session.chunk_size, "dtype": options.dtype,
