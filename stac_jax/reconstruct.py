@@ -20,7 +20,7 @@ import numpy as np
 
 from stac_jax.checkpoint import load
 from stac_jax.config import CacheConfig
-from stac_jax.export.colmap import write_colmap
+from stac_jax.export.colmap import finite_intrinsics, write_colmap
 from stac_jax.export.frames import read_cameras, read_frame, write_frame
 from stac_jax.export.outdir import OutputDir
 from stac_jax.export.points import PointAccumulator
@@ -172,8 +172,11 @@ def _run(root, source, session, job, options: JobOptions, resume: bool, progress
     consume(session.flush())
     elapsed = time.perf_counter() - begin
     n = session.frames_seen
-    _write_exports(root, frames_dir, n, acc, hw)
-    return {
+    replaced = _write_exports(root, frames_dir, n, acc, hw)
+    if replaced:
+        print(f"warning: {replaced} of {n} cameras had a non-finite or non-positive focal length; sparse/ and "
+              "scene.glb use a 53-degree field of view for them (frames/*.npz keep the prediction)", file=sys.stderr)
+    return {"cameras_with_replaced_intrinsics": replaced,
         "frames": n, "frames_resumed": done, "height": source.height, "width": source.width,
         "cache": session.cache_config.policy.value, "chunk_size": session.chunk_size, "dtype": options.dtype,
         "points_written": len(acc.keys), "voxel_size": acc.voxel, "conf_percentile": options.conf_percentile,
@@ -184,8 +187,10 @@ def _run(root, source, session, job, options: JobOptions, resume: bool, progress
     }
 
 
-def _write_exports(root, frames_dir, n: int, acc: PointAccumulator, hw: tuple[int, int]) -> None:
+def _write_exports(root, frames_dir, n: int, acc: PointAccumulator, hw: tuple[int, int]) -> int:
+    """Write the whole-stream files; returns how many cameras had unusable intrinsics (replaced)."""
     ext, intr = read_cameras(frames_dir, n)
+    intr, replaced = finite_intrinsics(intr, hw)
     c2w = camera_to_world(ext)  # [N, 4, 4]
     pts, cols = acc.points()
     write_ply(os.path.join(root, "points.ply"), pts, cols)
@@ -200,3 +205,4 @@ def _write_exports(root, frames_dir, n: int, acc: PointAccumulator, hw: tuple[in
         f = read_frame(frames_dir, i)
         strip.append((f["image"], f["depth"]))
     write_preview(os.path.join(root, "preview.png"), pts, cols, c2w[:, :3, 3], strip)
+    return replaced

@@ -127,7 +127,7 @@ def restore_session(session, path) -> None:
         cache = ocp.StandardCheckpointer().restore(os.path.join(os.fspath(path), "state"), target)
     except (ValueError, KeyError, FileNotFoundError) as e:
         raise ResumeError(f"checkpoint {os.fspath(path)} does not match this session's cache layout: {e}") from None
-    session._cache = jax.tree.map(lambda x: jnp.array(x, copy=True), cache)
+    session._cache = jax.tree.map(lambda x: jnp.asarray(np.asarray(x)), cache)  # placed like a fresh cache
     session._hw = tuple(hw)
     session._next_index = int(meta["frames_seen"])
 

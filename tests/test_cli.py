@@ -1,90 +1,203 @@
-"""`stac-jax reconstruct` on the bundled sample frames and tiny model: outputs, cache option, refusals.
+"""`stac-jax reconstruct` end to end on the bundled sample frames and tiny model: every output read back by an
+independent reader, inputs, refusals that leave nothing behind, --force, and --resume after an interruption.
 
-Two model runs only (full, then window:3 with --force into the same directory): each new stream shape/policy
-costs a compile.
+Every model run uses the default STAC cache with 4-frame chunks at 56x70, so they share one compiled step.
 """
 from __future__ import annotations
 
-import json
+import os
 
 import numpy as np
 import pytest
 
+import stac_jax.reconstruct as job
+from media import write_mp4
 from stac_jax.cli import DEMO_FRAMES, main
-from stac_jax.io import read_ply
+from stac_jax.export.frames import FIELDS
+from stac_jax.io import list_images, read_ply, read_rgb
+from stac_jax.model.geometry import camera_to_world
 
 FRAMES = 8
 H, W = 56, 70
+OUTPUTS = ["frames", "points.ply", "preview.png", "scene.glb", "sparse", "stats.json", "trajectory.txt"]
 
 
 def _reconstruct(*args) -> int:
     return main(["reconstruct", *map(str, args), "--no-progress"])
 
 
-def _check_outputs(out):
-    assert sorted(p.name for p in out.iterdir()) == ["depth", "points.ply", "stats.json", "trajectory.txt"]
-    pts, cols = read_ply(out / "points.ply")
-    assert len(pts) > 0 and pts.shape[1] == 3 and np.all(np.isfinite(pts))
-    assert cols is not None and cols.shape == pts.shape and cols.dtype == np.uint8
-    rows = [line.split() for line in (out / "trajectory.txt").read_text().splitlines()]
-    assert len(rows) == FRAMES and all(len(r) == 8 for r in rows)
-    traj = np.array(rows, np.float64)
-    np.testing.assert_array_equal(traj[:, 0], np.arange(FRAMES))
-    assert np.all(np.isfinite(traj))
-    np.testing.assert_allclose(np.linalg.norm(traj[:, 4:], axis=1), 1.0, atol=1e-6)
-    depth_files = sorted(p.name for p in (out / "depth").iterdir())
-    assert depth_files == [f"{i:06d}.npy" for i in range(FRAMES)]
-    depths = np.stack([np.load(out / "depth" / f) for f in depth_files])
-    assert depths.shape == (FRAMES, H, W) and depths.dtype == np.float32 and np.all(np.isfinite(depths))
-    stats = json.loads((out / "stats.json").read_text())
-    assert stats["frames"] == FRAMES and stats["points_written"] == len(pts)
-    assert stats["chunk_size"] == 1 and stats["fps"] > 0
-    return traj, depths, stats
+def _read_tum(path) -> np.ndarray:
+    rows = [line.split() for line in path.read_text().splitlines()]
+    assert all(len(r) == 8 for r in rows)
+    return np.array(rows, np.float64)
 
 
 @pytest.fixture(scope="module")
 def full_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("cli") / "out"
     assert _reconstruct("--out", out) == 0
-    return out, _check_outputs(out)
+    return out
 
 
-def test_reconstruct_defaults_write_every_output(full_run, capsys):
-    _, (traj, _, stats) = full_run
-    assert stats["cache"] == "full" and stats["images_dir"] == DEMO_FRAMES
-    assert stats["last_step"]["kv_bytes"] > 0
-    assert stats["last_step"]["kv_bytes"] == stats["last_step"]["kv_bytes_allocated"]  # 8 of 8 frames cached
-    assert np.all(traj[:, 7] >= 0)  # qw >= 0
+def test_default_run_writes_every_output_readable_elsewhere(full_run):
+    import json
+
+    import pycolmap
+    import trimesh
+    from PIL import Image
+
+    out = full_run
+    assert sorted(os.listdir(out)) == OUTPUTS
+    assert not [p for p in os.listdir(out.parent) if p.endswith(".partial")]
+    stats = json.loads((out / "stats.json").read_text())
+    assert stats["cache"] == "stac" and stats["chunk_size"] == 4 and stats["frames"] == FRAMES
+    frames = [np.load(out / "frames" / f"{i:06d}.npz") for i in range(FRAMES)]
+    assert sorted(os.listdir(out / "frames")) == [f"{i:06d}.npz" for i in range(FRAMES)]
+    assert set(frames[0].files) == set(FIELDS)
+    assert frames[0]["world_points"].shape == (H, W, 3) and frames[0]["depth"].shape == (H, W)
+    np.testing.assert_array_equal(frames[3]["image"], read_rgb(list_images(DEMO_FRAMES)[3]))
+    ext = np.stack([f["extrinsic"] for f in frames])
+    intr = np.stack([f["intrinsic"] for f in frames])
+    # points.ply: trimesh's PLY reader agrees with ours
+    pts, cols = read_ply(out / "points.ply")
+    cloud = trimesh.load(out / "points.ply")
+    assert len(pts) == stats["points_written"] > 0
+    np.testing.assert_array_equal(np.asarray(cloud.vertices, np.float32), pts)
+    np.testing.assert_array_equal(cloud.colors[:, :3], cols)
+    # trajectory.txt: camera-to-world of each frame's extrinsic
+    traj = _read_tum(out / "trajectory.txt")
+    np.testing.assert_array_equal(traj[:, 0], np.arange(FRAMES))
+    np.testing.assert_allclose(traj[:, 1:4], camera_to_world(ext.astype(np.float64))[:, :3, 3], atol=1e-6)
+    # COLMAP model: pycolmap reads it, with the same cameras and points
+    rec = pycolmap.Reconstruction(str(out / "sparse" / "0"))
+    assert (rec.num_images(), rec.num_cameras(), rec.num_points3D()) == (FRAMES, FRAMES, len(pts))
+    for i in range(FRAMES):
+        np.testing.assert_allclose(rec.images[i + 1].cam_from_world().matrix(), ext[i], atol=1e-5)
+        if np.all(np.isfinite(intr[i])):  # the random model predicts infinite focal lengths: replaced, counted
+            np.testing.assert_allclose(rec.cameras[i + 1].calibration_matrix(), intr[i], rtol=1e-6)
+    assert stats["cameras_with_replaced_intrinsics"] == int(np.sum(~np.isfinite(intr).all(axis=(1, 2))))
+    # scene.glb: one point cloud and a frustum per camera
+    scene = trimesh.load(out / "scene.glb")
+    kinds = [type(g).__name__ for g in scene.geometry.values()]
+    assert kinds.count("PointCloud") == 1 and kinds.count("Trimesh") == FRAMES
+    # preview.png: a picture with content
+    pic = np.asarray(Image.open(out / "preview.png").convert("RGB"))
+    assert pic.shape[1] == 640 and pic.shape[0] > 640 and pic.std() > 10
 
 
-def test_non_empty_out_is_refused_unless_force_then_window_cache(full_run, capsys):
-    out, (_, full_depths, _) = full_run
-    before = (out / "stats.json").read_text()
-    assert _reconstruct("--out", out) == 2
+def test_video_input_with_stride(tmp_path):
+    video = tmp_path / "clip.mp4"
+    write_mp4(video, np.stack([read_rgb(p) for p in list_images(DEMO_FRAMES)]))
+    out = tmp_path / "out"
+    assert _reconstruct(video, "--stride", "2", "--out", out) == 0
+    assert len(_read_tum(out / "trajectory.txt")) == 4
+    assert len(os.listdir(out / "frames")) == 4
+
+
+def _corrupt_folder(tmp_path):
+    d = tmp_path / "frames"
+    d.mkdir()
+    for i, p in enumerate(list_images(DEMO_FRAMES)[:3]):
+        data = open(p, "rb").read()
+        (d / f"{i}.png").write_bytes(data if i != 2 else data[:100])
+    return d
+
+
+@pytest.mark.parametrize("case, expect", [
+    ("--conf-percentile 150", "--conf-percentile must be in [0, 100), got 150"),
+    ("--chunk-size 0", "--chunk-size must be >= 1, got 0"),
+    ("--max-frames 0", "--max-frames must be >= 1, got 0"),
+    ("--stride 0", "--stride must be >= 1, got 0"),
+    ("--start 99", "--start 99 is past the end of"),
+    ("--cache lru", "unknown cache spec 'lru'"),
+    ("--checkpoint {tmp}/nowhere", "checkpoint directory not found"),
+    ("{tmp}/missing_dir", "input not found"),
+    ("{tmp}/frames", "cannot read image {tmp}/frames/2.png"),
+    ("--out-file", "is an existing file, not a folder"),
+])
+def test_bad_options_and_paths_exit_2_with_one_line_and_leave_nothing(tmp_path, capsys, case, expect):
+    _corrupt_folder(tmp_path)
+    (tmp_path / "a_file").write_text("keep me")
+    before = sorted(os.listdir(tmp_path))
+    out = tmp_path / "a_file" if case == "--out-file" else tmp_path / "new" / "deeper" / "out"
+    args = [] if case == "--out-file" else case.format(tmp=tmp_path).split()
+    assert _reconstruct(*args, "--out", out) == 2
     err = capsys.readouterr().err
-    assert "not empty" in err and "--force" in err
-    assert (out / "stats.json").read_text() == before
-    assert _reconstruct("--out", out, "--cache", "window:3", "--force") == 0
-    assert "wrote" in capsys.readouterr().out
-    _, depths, stats = _check_outputs(out)
-    assert stats["cache"] == "window"
-    # frame 0 plus the last 3 frames: identical to the full cache up to frame 3, different afterwards
-    np.testing.assert_allclose(depths[:4], full_depths[:4], rtol=1e-5, atol=1e-5)
-    assert np.abs(depths[7] - full_depths[7]).max() > 1e-4
+    assert err.startswith("error: ") and err.count("\n") == 1, err
+    assert expect.format(tmp=tmp_path) in err
+    assert sorted(os.listdir(tmp_path)) == before and (tmp_path / "a_file").read_text() == "keep me"
 
 
-def test_missing_images_dir_exits_2(tmp_path, capsys):
-    assert _reconstruct(tmp_path / "no_such_dir", "--out", tmp_path / "out") == 2
-    assert "not a directory" in capsys.readouterr().err
-    (tmp_path / "empty").mkdir()
-    assert _reconstruct(tmp_path / "empty", "--out", tmp_path / "out") == 2
-    assert "no images" in capsys.readouterr().err
-    assert not (tmp_path / "out").exists()
+def test_full_cache_that_does_not_fit_is_refused_up_front(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr("stac_jax.memcheck.device_memory_bytes", lambda device=None: 1000)
+    assert _reconstruct("--cache", "full", "--out", tmp_path / "out") == 2
+    err = capsys.readouterr().err
+    assert "CacheConfig.full(max_frames=8) preallocates" in err and "bytes" in err and "--cache stac" in err
+    assert os.listdir(tmp_path) == []
 
 
-def test_bad_checkpoint_and_cache_exit_2(tmp_path, capsys):
-    assert _reconstruct("--out", tmp_path / "out", "--checkpoint", tmp_path / "nowhere") == 2
-    assert "checkpoint directory not found" in capsys.readouterr().err
-    assert _reconstruct("--out", tmp_path / "out", "--cache", "lru") == 2
-    assert "unknown cache spec 'lru'" in capsys.readouterr().err
-    assert not (tmp_path / "out").exists()
+def test_failure_mid_run_leaves_nothing(tmp_path, capsys, monkeypatch):
+    calls = []
+
+    def failing_write(directory, r):
+        calls.append(r.index)
+        if len(calls) == 3:
+            raise OSError("No space left on device")
+
+    monkeypatch.setattr(job, "write_frame", failing_write)
+    assert _reconstruct("--out", tmp_path / "a" / "out") == 2
+    assert "No space left on device" in capsys.readouterr().err
+    assert os.listdir(tmp_path) == []  # neither the partial folder nor the parent it created
+
+
+def test_non_empty_out_is_refused_and_force_replaces_it_whole(tmp_path, capsys):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "stale.txt").write_text("old run")
+    assert _reconstruct("--out", out, "--max-frames", "4") == 2
+    assert "not empty; pass --force" in capsys.readouterr().err
+    assert (out / "stale.txt").exists()
+    assert _reconstruct("--out", out, "--max-frames", "4", "--force") == 0
+    assert sorted(os.listdir(out)) == OUTPUTS and len(os.listdir(out / "frames")) == 4
+    assert sorted(os.listdir(tmp_path)) == ["out"]
+
+
+def test_interrupted_run_resumes_bit_identically(full_run, tmp_path, capsys, monkeypatch):
+    out = tmp_path / "out"
+    real_write = job.write_frame
+
+    def interrupt_at_6(directory, r):
+        if r.index == 6:  # after the checkpoint at frame 4, in the middle of the second chunk
+            raise KeyboardInterrupt
+        real_write(directory, r)
+
+    monkeypatch.setattr(job, "write_frame", interrupt_at_6)
+    assert _reconstruct("--out", out, "--checkpoint-every", "4") == 130
+    assert "--resume" in capsys.readouterr().err
+    partial = tmp_path / ".out.partial"
+    assert not out.exists() and (partial / "_resume" / "session" / "meta.json").exists()
+    monkeypatch.setattr(job, "write_frame", real_write)
+    assert _reconstruct("--out", out) == 2
+    assert "pass --resume to continue it" in capsys.readouterr().err
+    assert _reconstruct("--out", out, "--resume", "--conf-percentile", "40") == 2
+    assert "conf_percentile = 50.0, this one 40.0" in capsys.readouterr().err
+    assert _reconstruct("--out", out, "--resume") == 0
+    assert not partial.exists() and sorted(os.listdir(out)) == OUTPUTS
+    for name in ("points.ply", "trajectory.txt", "scene.glb", "preview.png", "sparse/0/points3D.txt",
+                 "sparse/0/images.txt", "sparse/0/cameras.txt"):
+        assert (out / name).read_bytes() == (full_run / name).read_bytes(), name
+    for i in range(FRAMES):
+        a, b = np.load(out / "frames" / f"{i:06d}.npz"), np.load(full_run / "frames" / f"{i:06d}.npz")
+        for f in FIELDS:
+            np.testing.assert_array_equal(a[f], b[f])
+
+
+def test_resume_without_an_interrupted_run_is_refused(tmp_path, capsys):
+    assert _reconstruct("--out", tmp_path / "out", "--resume") == 2
+    assert "no interrupted run" in capsys.readouterr().err
+
+
+def test_version(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["--version"])
+    assert e.value.code == 0 and capsys.readouterr().out.startswith("stac-jax 0.")

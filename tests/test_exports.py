@@ -138,3 +138,15 @@ def test_preview_shows_points_trajectory_and_depths(tmp_path):
     strip = pic[640:]
     assert strip.std() > 20  # frames and depth maps, not a blank band
 
+
+
+def test_unusable_intrinsics_are_replaced_and_counted():
+    from stac_jax.export.colmap import finite_intrinsics
+
+    _, intr = _cameras(3)
+    intr[1, 0, 0] = np.inf
+    intr[2, 1, 1] = -1.0
+    got, n = finite_intrinsics(intr, HW)
+    assert n == 2
+    np.testing.assert_array_equal(got[0], intr[0])
+    np.testing.assert_array_equal(got[1], [[64, 0, 32], [0, 64, 24], [0, 0, 1]])

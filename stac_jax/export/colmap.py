@@ -13,6 +13,18 @@ import numpy as np
 from stac_jax.io import rotation_to_quaternion
 
 
+def finite_intrinsics(intrinsics: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, int]:
+    """[N, 3, 3] -> (a copy where a non-finite or non-positive focal length is replaced by max(H, W), i.e. a
+    ~53 degree field of view, and the principal point by the image centre; how many cameras were replaced).
+    Other tools reject such cameras; a trained model does not predict them, the bundled random one can."""
+    k = np.array(intrinsics, np.float64)
+    f = k[:, [0, 1], [0, 1]]
+    bad = ~np.all(np.isfinite(k.reshape(len(k), -1)), axis=1) | np.any(f <= 0, axis=1)
+    h, w = size
+    k[bad] = [[max(h, w), 0, w / 2], [0, max(h, w), h / 2], [0, 0, 1]]
+    return k, int(bad.sum())
+
+
 def write_colmap(directory, names, extrinsics: np.ndarray, intrinsics: np.ndarray, size: tuple[int, int],
                  points: np.ndarray, colors: np.ndarray) -> None:
     """extrinsics [N, 3, 4] world-to-camera, intrinsics [N, 3, 3], size (H, W), points [M, 3], colors [M, 3]
