@@ -1,0 +1,102 @@
+"""`stac-jax view` end to end: the viser server in a subprocess, headless Chromium takes a screenshot, and the
+screenshot must show the points (their colours) and the cameras. The server is always stopped."""
+from __future__ import annotations
+
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import time
+import types
+
+import numpy as np
+import pytest
+
+from stac_jax.export.frames import write_frame
+from stac_jax.io import write_ply
+
+POINT_RGB = (255, 0, 255)  # the accumulated cloud: magenta
+FRAME_RGB = (0, 160, 255)  # the selected frame's own points: blue
+H, W = 42, 56
+
+
+def _chromium() -> str:
+    exe = shutil.which("chromium") or shutil.which("chromium-browser")
+    if exe is None:
+        if os.environ.get("STAC_JAX_REQUIRE_BROWSER"):
+            pytest.fail("chromium is not installed (apt-get install -y chromium); .ci/run installs it")
+        pytest.skip("chromium is not installed (apt-get install -y chromium)")
+    return exe
+
+
+def _scene(out):
+    """A small reconstruction folder: a magenta cube of points, 3 cameras looking at it."""
+    rng = np.random.default_rng(0)
+    os.makedirs(out / "frames")
+    write_ply(out / "points.ply", rng.uniform(-1, 1, (4000, 3)) + [0, 0, 4], np.tile(POINT_RGB, (4000, 1)).astype(np.uint8))
+    k = np.array([[40.0, 0, W / 2], [0, 40.0, H / 2], [0, 0, 1]])
+    for i in range(3):
+        ext = np.concatenate([np.eye(3), [[-0.5 * i], [0.0], [0.0]]], axis=1)
+        pts = rng.uniform(-1, 1, (H, W, 3)) * [1, 1, 0.1] + [0, 0, 3]
+        write_frame(out / "frames", types.SimpleNamespace(
+            index=i, depth=np.full((H, W), 3.0), depth_conf=np.ones((H, W)), world_points=pts,
+            world_points_conf=np.ones((H, W)), intrinsic=k, extrinsic=ext,
+            image=np.broadcast_to(np.array(FRAME_RGB) / 255.0, (H, W, 3))))
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _wait_for_port(port: int, proc, timeout: float) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise AssertionError(f"the viewer exited early:\n{proc.stdout.read()}")
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=0.5):
+                return
+        except OSError:
+            time.sleep(0.2)
+    raise AssertionError(f"the viewer did not listen on 127.0.0.1:{port} within {timeout} s")
+
+
+def _near(img: np.ndarray, rgb, tol: int = 50) -> int:
+    return int(np.sum(np.all(np.abs(img.astype(int) - rgb) <= tol, axis=-1)))
+
+
+def test_view_serves_points_and_cameras_to_a_headless_browser(tmp_path):
+    from PIL import Image
+
+    chromium = _chromium()
+    out = tmp_path / "scene"
+    _scene(out)
+    port = _free_port()
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([os.getcwd(), os.environ.get("PYTHONPATH", "")]))
+    proc = subprocess.Popen([sys.executable, "-m", "stac_jax.cli", "view", str(out), "--port", str(port)],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+    try:
+        _wait_for_port(port, proc, timeout=30)
+        shot = tmp_path / "shot.png"
+        subprocess.run([chromium, "--headless", "--no-sandbox", "--use-angle=swiftshader",
+                        "--enable-unsafe-swiftshader", "--window-size=800,600", "--virtual-time-budget=10000",
+                        f"--screenshot={shot}", f"http://127.0.0.1:{port}/"],
+                       check=True, timeout=60, capture_output=True, cwd=tmp_path)
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=10)
+    log = proc.stdout.read()
+    assert f"http://127.0.0.1:{port}" in log  # bound to the loopback address only
+    img = np.asarray(Image.open(shot).convert("RGB"))
+    assert img.shape == (600, 800, 3)
+    img = img[160:]  # below the browser's notifications and the GUI panel's header
+    assert _near(img, POINT_RGB) > 500, "the accumulated points are not on screen"
+    assert _near(img, FRAME_RGB) > 2000, "the selected frame's points are not on screen"
+    assert _near(img, (200, 40, 40)) + _near(img, (255, 200, 0)) > 50, "no camera frusta on screen"
