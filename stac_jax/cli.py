@@ -79,6 +79,10 @@ def _run_reconstruct(args) -> int:
 
 
 def _run_view(args) -> int:
+    try:
+        import viser  # noqa: F401
+    except ImportError:
+        raise ValueError("stac-jax view needs viser: pip install 'stac-jax[view]'") from None
     from stac_jax.viewer import serve
 
     serve(args.out, port=args.port, max_points=args.max_points)
