@@ -15,9 +15,9 @@ from stac_jax.io import list_images, read_rgb
 from stac_jax.resume import ResumeError, check_frame_size
 
 FIELDS = ("depth", "depth_conf", "world_points", "world_points_conf", "pose_enc", "extrinsic", "intrinsic")
-CASES = [  # (cache, chunk, frames): full and window in 2-frame chunks, STAC in its 4-frame chunks
-    (stac_jax.CacheConfig.full(8), 2, 6),
-    (stac_jax.CacheConfig.window(3), 2, 6),
+CASES = [  # (cache, chunk, frames): the README example's configurations (their compiled steps are shared)
+    (stac_jax.CacheConfig.full(max_frames=300), 4, 12),
+    (stac_jax.CacheConfig.window(size=5), 4, 12),  # frames leave the window from frame 6 on
     (stac_jax.CacheConfig.stac(), 4, 12),
 ]
 
@@ -64,24 +64,24 @@ def test_resume_at_every_chunk_boundary_is_bit_identical(model, tmp_path, cache,
 
 
 def test_save_refuses_a_partial_chunk_and_restore_refuses_mismatches(model, tmp_path):
-    frames = _frames(3)
-    s = stac_jax.Session(model, stac_jax.CacheConfig.window(3), 2)
-    _run(s, frames[:2])
-    s.push(frames[2])
+    window = stac_jax.CacheConfig.window(size=5)  # the configuration above: no new compilation
+    frames = _frames(4)
+    s = stac_jax.Session(model, window, 4)
+    s.push(frames[0])
     with pytest.raises(ValueError, match="1 frames are buffered in a partial chunk"):
         s.save(tmp_path / "x")
     assert not (tmp_path / "x").exists()
-    s = stac_jax.Session(model, stac_jax.CacheConfig.window(3), 2)
-    _run(s, frames[:2])
+    s = stac_jax.Session(model, window, 4)
+    _run(s, frames)
     s.save(tmp_path / "ck")
-    with pytest.raises(ResumeError, match="from another cache config: cache_config .*size=3"):
-        stac_jax.Session(model, stac_jax.CacheConfig.window(4), 2).restore(tmp_path / "ck")
+    with pytest.raises(ResumeError, match="from another cache config: cache_config .*size=5"):
+        stac_jax.Session(model, stac_jax.CacheConfig.window(4), 4).restore(tmp_path / "ck")
     with pytest.raises(ResumeError, match="from another chunk size"):
-        stac_jax.Session(model, stac_jax.CacheConfig.window(3), 1).restore(tmp_path / "ck")
+        stac_jax.Session(model, window, 2).restore(tmp_path / "ck")
     other = dataclasses.replace(model, params=jax.tree.map(lambda x: x * 1.5, model.params))
     with pytest.raises(ResumeError, match="from another model"):
-        stac_jax.Session(other, stac_jax.CacheConfig.window(3), 2).restore(tmp_path / "ck")
+        stac_jax.Session(other, window, 4).restore(tmp_path / "ck")
     with pytest.raises(ResumeError, match=r"from another frame size: \(56, 70\), the input has \(42, 70\)"):
         check_frame_size(tmp_path / "ck", (42, 70))
     with pytest.raises(ResumeError, match="not a session checkpoint"):
-        stac_jax.Session(model, stac_jax.CacheConfig.window(3), 2).restore(tmp_path)
+        stac_jax.Session(model, window, 4).restore(tmp_path)
