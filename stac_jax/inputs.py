@@ -239,14 +239,14 @@ def _video_frames(src: FrameSource, skip: int) -> Iterator[np.ndarray]:
 # -- what stream() accepts --------------------------------------------------------------------------------------
 
 
-def as_frames(frames) -> Iterable:
+def as_frames(frames, mode: str = "crop") -> Iterable:
     """Normalise `stream()`'s input: a path or list of paths (opened with `open_source`), a `[N, 3, H, W]`
     array (`load_images` output) or `[N, H, W, 3]` array (iterated frame by frame); anything else is returned
     unchanged (an iterable of `[H, W, 3]` frames)."""
     if isinstance(frames, (str, os.PathLike)):
-        return open_source(frames)
+        return open_source(frames, mode=mode)
     if isinstance(frames, (list, tuple)) and frames and all(isinstance(f, (str, os.PathLike)) for f in frames):
-        return open_source(list(frames))
+        return open_source(list(frames), mode=mode)
     if isinstance(frames, np.ndarray) and frames.ndim == 4:
         if frames.shape[-1] == 3:
             return iter(frames)

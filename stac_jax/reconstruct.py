@@ -110,6 +110,8 @@ def _describe(inputs) -> str | list[str]:
 
 def _restore(root, session, job, acc_opts, hw) -> PointAccumulator:
     ckpt = os.path.join(root, RESUME_DIR)
+    if not os.path.isdir(ckpt) and os.path.isdir(ckpt + ".old"):  # killed in the middle of `_save`'s swap
+        os.rename(ckpt + ".old", ckpt)
     if not os.path.isdir(ckpt):  # killed before the first checkpoint: start over in the same folder
         return PointAccumulator(*acc_opts)
     with open(os.path.join(ckpt, "job.json")) as f:

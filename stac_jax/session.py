@@ -205,7 +205,7 @@ def stream(frames: Iterable, model: Model, cache: CacheConfig | None = None, chu
     """
     session = Session(model, cache, chunk_size, camera_cache, dtype, preprocess_mode, attention)
 
-    frames = as_frames(frames)  # paths, load_images output and frame arrays too
+    frames = as_frames(frames, preprocess_mode)  # paths, load_images output and frame arrays too
 
     def results():
         for frame in frames:

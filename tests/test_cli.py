@@ -114,13 +114,15 @@ def _corrupt_folder(tmp_path):
     ("{tmp}/missing_dir", "input not found"),
     ("{tmp}/frames", "cannot read image {tmp}/frames/2.png"),
     ("--out-file", "is an existing file, not a folder"),
+    ("--out-under-file", "a_file is a file, not a folder"),
 ])
 def test_bad_options_and_paths_exit_2_with_one_line_and_leave_nothing(tmp_path, capsys, case, expect):
     _corrupt_folder(tmp_path)
     (tmp_path / "a_file").write_text("keep me")
     before = sorted(os.listdir(tmp_path))
-    out = tmp_path / "a_file" if case == "--out-file" else tmp_path / "new" / "deeper" / "out"
-    args = [] if case == "--out-file" else case.format(tmp=tmp_path).split()
+    out = {"--out-file": tmp_path / "a_file", "--out-under-file": tmp_path / "a_file" / "out"}.get(
+        case, tmp_path / "new" / "deeper" / "out")
+    args = [] if case.startswith("--out-") else case.format(tmp=tmp_path).split()
     assert _reconstruct(*args, "--out", out) == 2
     err = capsys.readouterr().err
     assert err.startswith("error: ") and err.count("\n") == 1, err
@@ -195,6 +197,11 @@ def test_interrupted_run_resumes_bit_identically(full_run, tmp_path, capsys, mon
 def test_resume_without_an_interrupted_run_is_refused(tmp_path, capsys):
     assert _reconstruct("--out", tmp_path / "out", "--resume") == 2
     assert "no interrupted run" in capsys.readouterr().err
+
+
+def test_view_of_a_folder_that_is_not_a_result_exits_2(tmp_path, capsys):
+    assert main(["view", str(tmp_path)]) == 2
+    assert "is not a reconstruction folder (no points.ply)" in capsys.readouterr().err
 
 
 def test_version(capsys):
