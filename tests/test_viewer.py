@@ -75,7 +75,8 @@ def test_view_serves_points_and_cameras_to_a_headless_browser(tmp_path):
     out = tmp_path / "scene"
     _scene(out)
     port = _free_port()
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([os.getcwd(), os.environ.get("PYTHONPATH", "")]))
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # the checkout, wherever pytest runs
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([root, os.environ.get("PYTHONPATH", "")]))
     proc = subprocess.Popen([sys.executable, "-m", "stac_jax.cli", "view", str(out), "--port", str(port)],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
     try:
