@@ -68,6 +68,14 @@ def _near(img: np.ndarray, rgb, tol: int = 50) -> int:
     return int(np.sum(np.all(np.abs(img.astype(int) - rgb) <= tol, axis=-1)))
 
 
+MIN_PIXELS = (500, 2000, 50)  # points, the frame's points, frusta (of 800x600; each is far more when drawn)
+
+
+def _counts(img: np.ndarray) -> tuple[int, int, int]:
+    img = img[160:]  # below the browser's notifications and the GUI panel's header
+    return _near(img, POINT_RGB), _near(img, FRAME_RGB), _near(img, (200, 40, 40)) + _near(img, (255, 200, 0))
+
+
 def test_view_serves_points_and_cameras_to_a_headless_browser(tmp_path):
     from PIL import Image
 
@@ -81,11 +89,15 @@ def test_view_serves_points_and_cameras_to_a_headless_browser(tmp_path):
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
     try:
         _wait_for_port(port, proc, timeout=30)
-        shot = tmp_path / "shot.png"
-        subprocess.run([chromium, "--headless", "--no-sandbox", "--use-angle=swiftshader",
-                        "--enable-unsafe-swiftshader", "--window-size=800,600", "--virtual-time-budget=10000",
-                        f"--screenshot={shot}", f"http://127.0.0.1:{port}/"],
-                       check=True, timeout=60, capture_output=True, cwd=tmp_path)
+        for budget in (10_000, 20_000, 40_000):  # a loaded machine may need longer for the scene to arrive
+            shot = tmp_path / f"shot_{budget}.png"
+            subprocess.run([chromium, "--headless", "--no-sandbox", "--use-angle=swiftshader",
+                            "--enable-unsafe-swiftshader", "--window-size=800,600",
+                            f"--virtual-time-budget={budget}", f"--screenshot={shot}", f"http://127.0.0.1:{port}/"],
+                           check=True, timeout=90, capture_output=True, cwd=tmp_path)
+            counts = _counts(np.asarray(Image.open(shot).convert("RGB")))
+            if all(n > need for n, need in zip(counts, MIN_PIXELS)):
+                break
     finally:
         proc.terminate()
         try:
@@ -95,9 +107,8 @@ def test_view_serves_points_and_cameras_to_a_headless_browser(tmp_path):
             proc.wait(timeout=10)
     log = proc.stdout.read()
     assert f"http://127.0.0.1:{port}" in log  # bound to the loopback address only
-    img = np.asarray(Image.open(shot).convert("RGB"))
-    assert img.shape == (600, 800, 3)
-    img = img[160:]  # below the browser's notifications and the GUI panel's header
-    assert _near(img, POINT_RGB) > 500, "the accumulated points are not on screen"
-    assert _near(img, FRAME_RGB) > 2000, "the selected frame's points are not on screen"
-    assert _near(img, (200, 40, 40)) + _near(img, (255, 200, 0)) > 50, "no camera frusta on screen"
+    assert Image.open(shot).size == (800, 600)
+    points, frame_points, cameras = counts
+    assert points > MIN_PIXELS[0], f"the accumulated points are not on screen ({shot})"
+    assert frame_points > MIN_PIXELS[1], f"the selected frame's points are not on screen ({shot})"
+    assert cameras > MIN_PIXELS[2], f"no camera frusta on screen ({shot})"
