@@ -16,8 +16,8 @@ from typing import Iterable, Iterator, Sequence
 
 import numpy as np
 
-from stac_jax.io import IMAGE_EXTS, PATCH, TARGET, _pad_to, _target_size, list_images, preprocess_frame, \
-    preprocess_pil
+from stac_jax.io import IMAGE_EXTS, PATCH, TARGET, _pad_to, _target_size, _to_rgb, list_images, \
+    preprocess_frame, preprocess_pil
 
 VIDEO_EXTS = (".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg")
 GLOB_CHARS = "*?["
@@ -64,8 +64,6 @@ class FrameSource:
             with Image.open(path) as im:
                 im.load()
                 if self.uniform:
-                    from stac_jax.io import _to_rgb
-
                     return self._fit(preprocess_frame(np.asarray(_to_rgb(im), np.uint8), self.mode), path)
                 arr = preprocess_pil(im, self.mode)  # [3, h, w]
         except OSError as e:
