@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import glob
 import os
+import warnings
 from typing import Iterable, Iterator, Sequence
 
 import numpy as np
@@ -231,7 +232,9 @@ def _video_frames(src: FrameSource, skip: int) -> Iterator[np.ndarray]:
         raise InputError(f"cannot decode {path} after frame {wanted[k - 1] if k else 'start'}: {e}") from None
     finally:
         container.close()
-    raise InputError(f"{path} ended after {k} of the {len(wanted)} selected frames (truncated video?)")
+    # the header's frame count can be a little off (variable frame rate, edit lists): say so and stop here
+    warnings.warn(f"{path} ended after {k} of the {len(wanted)} selected frames its header announced; the "
+                  f"reconstruction covers the {k} frames it has", stacklevel=2)
 
 
 # -- what stream() accepts --------------------------------------------------------------------------------------

@@ -1,6 +1,7 @@
 """Frame sources (folder, glob, list, video) checked before any work; what `stream()` accepts."""
 from __future__ import annotations
 
+import dataclasses
 import os
 
 import numpy as np
@@ -90,6 +91,9 @@ def test_video_lazy_decode_with_start_stride_max_frames(tmp_path):
     np.testing.assert_array_equal(next(src.iter_from(2)), got[2])  # resuming skips exactly
     with pytest.raises(InputError, match=r"--start 8 is past the end of .*clip\.mp4 \(8 frames\)"):
         open_source(str(video), start=8)
+    announced = dataclasses.replace(src, frame_ids=(6, 7, 8, 9))  # a header that counts more frames than there are
+    with pytest.warns(UserWarning, match=r"clip\.mp4 ended after 2 of the 4 selected frames"):
+        assert len(list(announced)) == 2
     (tmp_path / "broken.mp4").write_bytes(b"\x00" * 100)
     with pytest.raises(InputError, match=r"cannot open video .*broken\.mp4"):
         open_source(str(tmp_path / "broken.mp4"))
