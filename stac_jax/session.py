@@ -19,8 +19,10 @@ from stac_jax import api
 from stac_jax.attention import AttentionImpl
 from stac_jax.checkpoint import Model
 from stac_jax.config import CacheConfig, CameraCacheMode
+from stac_jax.inputs import as_frames
 from stac_jax.io import preprocess_frame
-from stac_jax.step import TRACES, StreamCache, cache_device_bytes
+from stac_jax.memcheck import check_cache_fits
+from stac_jax.step import TRACES, StreamCache, StreamShape, cache_device_bytes
 
 # Jitted steps shared by every wrapper, per mesh (None: unsharded), so a new stream of the same spec (the next
 # sequence of an evaluation, say) does not compile again.
@@ -114,9 +116,10 @@ class _Engine:
         self.hw: tuple[int, int] | None = None
         self.seen: list[int] = []  # per stream: frames taken (host counter)
 
-    def _start(self, streams: int, hw):
+    def start(self, streams: int, hw):
         n = 1 if self.devices is None else len(self.devices)
         batch = -(-streams // n) * n  # streams padded to a multiple of the devices (the extra rows stay masked)
+        check_cache_fits(self.policy, StreamShape(batch, self.chunk_size, *hw))
         self.cache = api.init_cache(self.model, self.cache_config, batch=batch, chunk=self.chunk_size,
                                     height=hw[0], width=hw[1], devices=self.devices, **self.spec_args)
         self.params = api.replicate(jax.tree.map(jax.numpy.asarray, self.model.params), self.cache)
@@ -138,7 +141,7 @@ class _Engine:
     def chunk(self, images: list[list[np.ndarray]]) -> _Chunk:
         """Per-stream lists of at most T prepared frames -> a padded, masked chunk."""
         if self.cache is None:
-            self._start(len(images), next(im for ims in images for im in ims).shape[:2])
+            self.start(len(images), next(im for ims in images for im in ims).shape[:2])
         b, t = self.cache.spec.shape.batch, self.chunk_size
         frames = np.zeros((b, t) + self.hw + (3,), np.float32)
         valid = np.zeros((b, t), bool)
@@ -213,6 +216,19 @@ class Session:
     def flush(self) -> list[FrameResult]:
         """Run the buffered frames of a partial last chunk (masked to the chunk length: no new compilation)."""
         return self._run() if self._pending else []
+
+    def save(self, path) -> None:
+        """Write the cache and counters to `path` at a chunk boundary (orbax, atomic): `stac_jax.resume`."""
+        from stac_jax.resume import save_session
+
+        save_session(self, path)
+
+    def restore(self, path) -> "Session":
+        """Continue from a `save()`d checkpoint of the same model/cache/frame size (refused by name otherwise)."""
+        from stac_jax.resume import restore_session
+
+        restore_session(self, path)
+        return self
 
     @property
     def traces(self) -> int:
@@ -318,4 +334,5 @@ def stream(frames: Iterable, model: Model, cache: CacheConfig | None = None, chu
     STAC (the paper's setting), 1 (plain causal streaming) otherwise.
     """
     engine = _Engine(model, cache, chunk_size, camera_cache, dtype, preprocess_mode, attention, None)
+    frames = as_frames(frames, preprocess_mode)  # paths, load_images output and frame arrays too
     return _pipeline(engine, [iter(frames)], overlap, multi=False)
