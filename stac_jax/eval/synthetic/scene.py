@@ -33,12 +33,28 @@ class Box:
 
 
 @dataclasses.dataclass(frozen=True)
+class Texture:
+    """The procedural texture: a checker of `checker` m cells, a sinusoid of `wave` rad/m along a per-surface
+    direction and a fine sinusoid of `fine` rad/m per axis, mixed with `weights` (base, checker, wave, fine)."""
+
+    checker: float = 0.25
+    wave: float = 9.0
+    fine: tuple[float, float, float] = (23.0, 17.0, 29.0)
+    weights: tuple[float, float, float, float] = (0.45, 0.3, 0.15, 0.1)
+
+    def __post_init__(self):
+        if self.checker <= 0:
+            raise ValueError(f"checker cell size must be > 0, got {self.checker}")
+
+
+@dataclasses.dataclass(frozen=True)
 class SceneConfig:
     room_half: tuple[float, float] = (3.0, 2.5)  # Lx, Ly (m)
     room_height: float = 3.0  # Lz (m)
     num_centre_boxes: int = 3
     num_wall_boxes: int = 4
     seed: int = 0
+    texture: Texture = Texture()
 
     def __post_init__(self):
         if min(self.room_half) <= 1.0 or self.room_height <= 1.0:
@@ -132,11 +148,14 @@ class Scene:
 
     def shade(self, points: np.ndarray, surface: np.ndarray) -> np.ndarray:
         """Texture colour [N, 3] in [0, 1] of surface points [N, 3]."""
-        q = np.floor((points + 0.1) / 0.25).astype(np.int64)  # offset: walls sit off the edges
+        tex = self.config.texture
+        q = np.floor((points + 0.1) / tex.checker).astype(np.int64)  # offset: walls sit off the edges
         checker = (q.sum(axis=1) & 1).astype(np.float64)
-        wave = 0.5 + 0.5 * np.sin(np.einsum("ni,ni->n", points, self._pattern_dirs[surface]) * 9.0)
-        fine = 0.5 + 0.5 * np.sin(points[:, 0] * 23.0 + points[:, 1] * 17.0 + points[:, 2] * 29.0)
-        shade = 0.45 + 0.3 * checker + 0.15 * wave + 0.1 * fine
+        wave = 0.5 + 0.5 * np.sin(np.einsum("ni,ni->n", points, self._pattern_dirs[surface]) * tex.wave)
+        fx, fy, fz = tex.fine
+        fine = 0.5 + 0.5 * np.sin(points[:, 0] * fx + points[:, 1] * fy + points[:, 2] * fz)
+        w0, w1, w2, w3 = tex.weights
+        shade = w0 + w1 * checker + w2 * wave + w3 * fine
         return np.clip(self.colours[surface] * shade[:, None], 0.0, 1.0)
 
     def render(self, c2w: np.ndarray, intrinsic: np.ndarray, height: int, width: int) -> Rendered:

@@ -1,0 +1,233 @@
+"""The training run: init or resume, jitted steps, orbax training checkpoints, a JSON log, the final export.
+
+    OUT/
+      train_config.json   the run's TrainConfig (a resumed run must match it)
+      state/<step>/       orbax CheckpointManager: params, optimiser state, step (last `keep` kept)
+      log.json            {"config": ..., "entries": [{"step", "time_s", "lr", "objective", ...}]}
+      final/              stac_jax checkpoint (stac_jax.load), written when the run reaches `steps`
+
+The data of step i depends only on (data seed, i) and the step is deterministic on CPU, so a killed run resumed
+from its last checkpoint reaches the same parameters as an uninterrupted one (tests/test_train.py).
+Every file is written to a temporary name and renamed, so a killed run leaves no half-written output.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import shutil
+import time
+from pathlib import Path
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from stac_jax import checkpoint as ckpt
+from stac_jax.config import ModelConfig, ModelKind, as_enum
+from stac_jax.model.vggt import CausalVGGT
+from stac_jax.train.data import Batch, DataConfig, make_batch
+from stac_jax.train.forward import causal_forward
+from stac_jax.train.losses import LossConfig, total_loss
+from stac_jax.train.optim import OptimConfig, make_optimizer, schedule
+from stac_jax.train.sizes import ModelSize, model_config
+
+DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    size: ModelSize = ModelSize.SMALL
+    data: DataConfig = DataConfig()
+    optim: OptimConfig = OptimConfig()
+    loss: LossConfig = LossConfig()
+    steps: int = 1000
+    chunk: int = 1  # frames per causal chunk (1 = StreamVGGT / STream3R frame-causal training)
+    dtype: str = "float32"  # compute dtype of the aggregator ("bfloat16" optional; params stay float32)
+    remat: bool = False
+    init_seed: int = 0
+    checkpoint_every: int = 50
+    keep: int = 2
+
+    def __post_init__(self):
+        object.__setattr__(self, "size", as_enum(ModelSize, self.size))
+        if self.dtype not in DTYPES:
+            raise ValueError(f"dtype must be one of {sorted(DTYPES)}, got {self.dtype!r}")
+        if self.steps < 1 or self.checkpoint_every < 1 or self.keep < 1:
+            raise ValueError("steps, checkpoint_every and keep must be >= 1")
+        if self.chunk < 1 or self.data.frames % self.chunk:
+            raise ValueError(f"frames ({self.data.frames}) must be a positive multiple of chunk ({self.chunk})")
+
+    @property
+    def model(self) -> ModelConfig:
+        return model_config(self.size, img_size=max(self.data.height, self.data.width))
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["size"] = self.size.value
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "TrainConfig":
+        d = dict(d)
+        return cls(data=DataConfig(**d.pop("data")), optim=OptimConfig(**d.pop("optim")),
+                   loss=LossConfig(**d.pop("loss")), **d)
+
+
+_TOKEN_STD = {"pos_embed": 0.02, "cls_token": 1e-6, "register_tokens": 1e-6, "camera_token": 1e-6,
+              "register_token": 1e-6, "mask_token": 0.0, "empty_pose_tokens": 0.0}
+
+
+def init_params(cfg: ModelConfig, seed: int):
+    """Freshly initialised params (a Flax param tree), drawn in numpy from the tree's shapes.
+
+    Flax's own `init` compiles the whole forward (~1 min on 2 CPU cores even for the micro model); the rules
+    here are the modules' defaults: Dense/Conv kernels LeCun normal (std 1/sqrt(fan_in)), biases 0, LayerNorm
+    scales 1, LayerScale gammas 0.01, learned tokens normal(std in `_TOKEN_STD`). Deterministic in `seed`.
+    """
+    rng = np.random.default_rng([seed, 0x1417])
+
+    def leaf(path, x):
+        name = path[-1].key
+        if name == "kernel":
+            fan_in = int(np.prod(x.shape[:-1]))
+            return rng.normal(0.0, 1.0 / np.sqrt(fan_in), x.shape).astype(np.float32)
+        if name == "bias":
+            return np.zeros(x.shape, np.float32)
+        if name == "scale":
+            return np.ones(x.shape, np.float32)
+        if name == "gamma":
+            return np.full(x.shape, 0.01, np.float32)
+        if name in _TOKEN_STD:
+            return (rng.normal(0.0, 1.0, x.shape) * _TOKEN_STD[name]).astype(np.float32)
+        raise ValueError(f"no initialisation rule for param {jax.tree_util.keystr(path)}")
+
+    shapes = ckpt.param_shapes(cfg)
+    return jax.tree.map(jnp.asarray, jax.tree_util.tree_map_with_path(leaf, shapes))
+
+
+_STEP_CACHE: dict = {}  # compiled train steps shared by runs of the same configuration (tests, resumed pieces)
+
+
+def train_step_for(cfg: TrainConfig):
+    """(optimizer, jitted step) for a config; runs differing only in bookkeeping share one compiled step."""
+    key = dataclasses.replace(cfg, init_seed=0, checkpoint_every=1, keep=1)
+    if key not in _STEP_CACHE:
+        optimizer = make_optimizer(cfg.optim, cfg.steps)
+        _STEP_CACHE[key] = (optimizer, make_train_step(cfg, optimizer))
+    return _STEP_CACHE[key]
+
+
+def make_train_step(cfg: TrainConfig, optimizer):
+    """jitted (params, opt_state, batch) -> (params, opt_state, metrics); params and state donated."""
+    model = CausalVGGT(cfg.model, DTYPES[cfg.dtype])
+
+    def loss_fn(params, batch: Batch):
+        out = causal_forward(model, params, batch.images, cfg.chunk, cfg.remat)
+        return total_loss(out, batch, cfg.loss)
+
+    def step(params, opt_state, batch: Batch):
+        (_, parts), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, batch)
+        updates, opt_state = optimizer.update(grads, opt_state, params)
+        params = jax.tree.map(lambda p, u: p + u, params, updates)
+        return params, opt_state, {**parts, "grad_norm": _global_norm(grads)}
+
+    return jax.jit(step, donate_argnums=(0, 1))
+
+
+def _global_norm(tree):
+    return jnp.sqrt(sum(jnp.sum(jnp.square(x)) for x in jax.tree.leaves(tree)))
+
+
+def _write_json(path: Path, obj) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=1)
+    os.replace(tmp, path)
+
+
+@dataclasses.dataclass
+class TrainResult:
+    params: object
+    step: int  # steps done
+    log: list
+    final: Path | None  # the exported checkpoint, when the run reached cfg.steps
+
+
+def _prepare_out(out: Path, cfg: TrainConfig, resume: bool) -> None:
+    cfg_path = out / "train_config.json"
+    if out.exists() and any(out.iterdir()):
+        if not resume:
+            raise FileExistsError(f"{out} is not empty; pass --resume to continue the run in it")
+        if not cfg_path.is_file():
+            raise ValueError(f"cannot resume in {out}: no train_config.json (not a training directory)")
+        old = json.loads(cfg_path.read_text())
+        if old != cfg.to_dict():
+            diff = sorted(k for k in set(old) | set(cfg.to_dict()) if old.get(k) != cfg.to_dict().get(k))
+            raise ValueError(f"cannot resume in {out}: the run's config differs in {diff}")
+    out.mkdir(parents=True, exist_ok=True)
+    if not cfg_path.is_file():
+        _write_json(cfg_path, cfg.to_dict())
+
+
+def _export(out: Path, params, cfg: TrainConfig, step: int) -> Path:
+    final, partial = out / "final", out / ".final.partial"
+    if partial.exists():
+        shutil.rmtree(partial)
+    ckpt.save(partial, params, cfg.model, ModelKind.STREAM3R,
+              extra={"training": {"steps": step, "config": cfg.to_dict()}})
+    if final.exists():
+        shutil.rmtree(final)  # only reached on our own run directory (resume checked its train_config.json)
+    os.replace(partial, final)
+    return final
+
+
+def train(cfg: TrainConfig, out, resume: bool = False, time_limit_s: float | None = None,
+          log: Callable[[str], None] = print, log_every: int = 10) -> TrainResult:
+    """Train (or resume) in `out`; stop at cfg.steps (then export `final/`) or after `time_limit_s`."""
+    import orbax.checkpoint as ocp
+
+    out = Path(out).absolute()
+    _prepare_out(out, cfg, resume)
+    optimizer, step_fn = train_step_for(cfg)
+    lr_at = schedule(cfg.optim, cfg.steps)
+    options = ocp.CheckpointManagerOptions(max_to_keep=cfg.keep, enable_async_checkpointing=False)
+    with ocp.CheckpointManager(out / "state", options=options) as manager:
+        params = init_params(cfg.model, cfg.init_seed)
+        opt_state = optimizer.init(params)
+        start = 0
+        latest = manager.latest_step() if resume else None
+        if latest is not None:
+            target = jax.tree.map(ocp.utils.to_shape_dtype_struct, {"params": params, "opt_state": opt_state})
+            restored = manager.restore(latest, args=ocp.args.StandardRestore(target))
+            params, opt_state, start = restored["params"], restored["opt_state"], latest
+            log(f"resumed at step {start} from {out / 'state'}")
+        log_path = out / "log.json"
+        entries = json.loads(log_path.read_text())["entries"] if (resume and log_path.is_file()) else []
+        entries = [e for e in entries if e["step"] <= start]
+        t0 = time.perf_counter()
+        step = start
+        while step < cfg.steps:
+            batch = Batch(*(jnp.asarray(x) for x in make_batch(cfg.data, step)))
+            t_step = time.perf_counter()
+            params, opt_state, metrics = step_fn(params, opt_state, batch)
+            metrics = {k: float(v) for k, v in metrics.items()}  # blocks until the step is done
+            step += 1
+            entries.append({"step": step, "time_s": time.perf_counter() - t_step, "lr": float(lr_at(step - 1)),
+                            **metrics})
+            if not np.isfinite(metrics["objective"]):
+                raise FloatingPointError(f"step {step}: the loss is not finite ({metrics['objective']})")
+            stop = time_limit_s is not None and time.perf_counter() - t0 > time_limit_s
+            if step % cfg.checkpoint_every == 0 or step == cfg.steps or stop:
+                manager.save(step, args=ocp.args.StandardSave({"params": params, "opt_state": opt_state}))
+                manager.wait_until_finished()
+                _write_json(log_path, {"config": cfg.to_dict(), "entries": entries})
+            if step % log_every == 0 or step == cfg.steps or step == start + 1:
+                log(f"step {step}/{cfg.steps} loss {metrics['objective']:.4f} ({entries[-1]['time_s']:.2f} s)")
+            if stop:
+                log(f"time limit reached after step {step}; resume with --resume")
+                break
+    _write_json(log_path, {"config": cfg.to_dict(), "entries": entries})
+    final = _export(out, params, cfg, step) if step >= cfg.steps else None
+    return TrainResult(params, step, entries, final)

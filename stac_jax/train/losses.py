@@ -1,0 +1,90 @@
+"""VGGT-family losses on one batch: confidence-weighted depth and point-map regression with a multi-scale
+gradient term, and an L1 camera loss on the pose encoding.
+
+For a prediction x with confidence c (> 1, the heads' 1 + exp) against ground truth y on the valid pixels:
+
+    conf term   γ·‖x − y‖·c − α·log c                    (mean over valid pixels)
+    reg term    ‖x − y‖                                   (mean over valid pixels; logged, also optimised)
+    grad term   mean over 4 scales (stride 2^k) of Σ(γ·|∂(x − y)|·c − α·log c) / #valid
+                (finite differences of the masked residual along x and y, clamped at 100)
+
+Camera: |t − t̂|₁ (clamped at 100), |q − q̂|₁, ½·|fov − fov̂|₁, means over frames, on the final refinement
+iteration (the model returns only that one). Weights (VGGT's training config): camera 5, depth 1, points 1,
+γ = 1, α = 0.2. Ground truth is normalised in `data.py` (first camera frame, mean point distance 1).
+
+Shape letters: `B` batch, `S` frames, `H`, `W` rows/cols, `N` = B·S.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import jax.numpy as jnp
+
+F32 = jnp.float32
+CLAMP = 100.0
+
+
+@dataclasses.dataclass(frozen=True)
+class LossConfig:
+    camera_weight: float = 5.0
+    depth_weight: float = 1.0
+    point_weight: float = 1.0
+    gamma: float = 1.0  # weight of the confidence-scaled error
+    alpha: float = 0.2  # weight of the −log c regulariser
+    grad_scales: int = 4
+    focal_weight: float = 0.5
+
+
+def _masked_mean(x, mask):
+    return jnp.sum(jnp.where(mask, x, 0.0)) / jnp.maximum(jnp.sum(mask), 1)
+
+
+def gradient_loss(diff, mask, conf, gamma: float, alpha: float):
+    """diff [N, H, W, C] residual, mask [N, H, W], conf [N, H, W] -> scalar (one scale)."""
+    m = mask[..., None].astype(F32)
+    d = diff * m
+    gx = jnp.minimum(jnp.abs(d[:, :, 1:] - d[:, :, :-1]), CLAMP) * (m[:, :, 1:] * m[:, :, :-1])
+    gy = jnp.minimum(jnp.abs(d[:, 1:] - d[:, :-1]), CLAMP) * (m[:, 1:] * m[:, :-1])
+    cx, cy = conf[:, :, 1:, None], conf[:, 1:, :, None]
+    lx = gamma * gx * cx - alpha * jnp.log(cx)
+    ly = gamma * gy * cy - alpha * jnp.log(cy)
+    return (jnp.sum(lx) + jnp.sum(ly)) / jnp.maximum(jnp.sum(m) * diff.shape[-1], 1.0)
+
+
+def regression_loss(pred, gt, mask, conf, cfg: LossConfig) -> dict:
+    """pred, gt [N, H, W, C]; mask, conf [N, H, W] -> {'conf', 'reg', 'grad'} scalars."""
+    err = jnp.linalg.norm(pred - gt, axis=-1)  # [N, H, W]
+    conf_term = cfg.gamma * err * conf - cfg.alpha * jnp.log(conf)
+    diff = pred - gt
+    grad = 0.0
+    for k in range(cfg.grad_scales):
+        st = 2 ** k
+        grad = grad + gradient_loss(diff[:, ::st, ::st], mask[:, ::st, ::st], conf[:, ::st, ::st], cfg.gamma,
+                                    cfg.alpha)
+    return {"conf": _masked_mean(conf_term, mask), "reg": _masked_mean(err, mask), "grad": grad / cfg.grad_scales}
+
+
+def camera_loss(pred_pose, gt_pose, cfg: LossConfig) -> dict:
+    """pred_pose, gt_pose [B, S, 9] -> {'T', 'R', 'FL', 'camera'}."""
+    lt = jnp.mean(jnp.minimum(jnp.abs(pred_pose[..., :3] - gt_pose[..., :3]), CLAMP))
+    lr = jnp.mean(jnp.abs(pred_pose[..., 3:7] - gt_pose[..., 3:7]))
+    lf = jnp.mean(jnp.abs(pred_pose[..., 7:] - gt_pose[..., 7:]))
+    return {"T": lt, "R": lr, "FL": lf, "camera": lt + lr + cfg.focal_weight * lf}
+
+
+def total_loss(out, batch, cfg: LossConfig) -> tuple[jnp.ndarray, dict]:
+    """out: SequenceOut; batch: Batch arrays (jnp). -> (objective, named scalars)."""
+    b, s, h, w = batch.depth.shape
+    n = b * s
+    mask = batch.valid.reshape(n, h, w)
+    dep = regression_loss(out.depth.reshape(n, h, w, 1), batch.depth.reshape(n, h, w, 1), mask,
+                          out.depth_conf.reshape(n, h, w), cfg)
+    pts = regression_loss(out.world_points.reshape(n, h, w, 3), batch.world_points.reshape(n, h, w, 3), mask,
+                          out.world_points_conf.reshape(n, h, w), cfg)
+    cam = camera_loss(out.pose_enc, batch.pose_enc, cfg)
+    objective = (cfg.camera_weight * cam["camera"]
+                 + cfg.depth_weight * (dep["conf"] + dep["reg"] + dep["grad"])
+                 + cfg.point_weight * (pts["conf"] + pts["reg"] + pts["grad"]))
+    parts = {"objective": objective, **{f"depth_{k}": v for k, v in dep.items()},
+             **{f"point_{k}": v for k, v in pts.items()}, **{f"camera_{k}": v for k, v in cam.items()}}
+    return objective, parts

@@ -1,0 +1,165 @@
+"""Training (stac_jax.train): the causal training forward equals streaming, losses against a plain reference,
+one step lowers the loss, a killed-and-resumed run equals an uninterrupted one, the export loads and streams.
+
+Everything runs the `micro` size on 2-frame (or 4-frame) 28x28 sequences, so it compiles one train step, one
+training forward and one streaming step.
+"""
+from __future__ import annotations
+
+import functools
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import stac_jax
+from stac_jax.checkpoint import Model
+from stac_jax.eval.synthetic.training import Split
+from stac_jax.model.vggt import CausalVGGT
+from stac_jax.train import losses
+from stac_jax.train.data import Batch, DataConfig, make_batch
+from stac_jax.train.forward import causal_forward
+from stac_jax.train.loop import TrainConfig, init_params, train, train_step_for
+from stac_jax.train.optim import OptimConfig
+from stac_jax.train.sizes import ModelSize, model_config
+
+H = W = 28
+CFG = TrainConfig(size=ModelSize.MICRO, data=DataConfig(batch=1, frames=2, height=H, width=W),
+                  optim=OptimConfig(lr=2e-3, warmup_steps=0), steps=4, chunk=1, checkpoint_every=2)
+MICRO = model_config(ModelSize.MICRO, img_size=H)
+
+
+@functools.lru_cache(maxsize=None)
+def _forward(chunk: int):
+    model = CausalVGGT(MICRO)
+    return jax.jit(lambda params, images: causal_forward(model, params, images, chunk))
+
+
+def _sensitive_params(seed=0):
+    """Micro params with LayerScale gammas 1 (at 0.01 every block barely changes the residual stream)."""
+    params = init_params(MICRO, seed)
+    return jax.tree_util.tree_map_with_path(
+        lambda p, x: jnp.ones_like(x) if p[-1].key == "gamma" else x, params)
+
+
+def _stream(params, frames, chunk):
+    session_model = Model(params, MICRO)
+    results = list(stac_jax.stream(list(frames), session_model, stac_jax.CacheConfig.full(len(frames)), chunk))
+    return {k: np.stack([getattr(r, k) for r in results])
+            for k in ("depth", "depth_conf", "world_points", "world_points_conf", "pose_enc")}
+
+
+def test_training_forward_equals_streaming_and_is_causal():
+    frames = make_batch(DataConfig(batch=1, frames=4, height=H, width=W), 0, Split.HELD_OUT).images  # [1, 4, H, W, 3]
+    params = _sensitive_params()
+    out = _forward(2)(params, jnp.asarray(frames))
+    streamed = _stream(params, frames[0], chunk=2)
+    for name, ref in streamed.items():
+        np.testing.assert_allclose(np.asarray(getattr(out, name))[0], ref, rtol=2e-4, atol=2e-4, err_msg=name)
+    # causality: changing the last chunk leaves the first chunk's outputs unchanged, and changes its own
+    changed = frames.copy()
+    changed[:, 2:] = changed[:, 2:][..., ::-1]
+    out2 = _forward(2)(params, jnp.asarray(changed))
+    np.testing.assert_array_equal(np.asarray(out2.world_points)[:, :2], np.asarray(out.world_points)[:, :2])
+    assert np.abs(np.asarray(out2.world_points)[:, 2:] - np.asarray(out.world_points)[:, 2:]).max() > 1e-2
+    # and frame 1 sees frame 0 (same chunk), so the test above would catch a missing cache
+    changed0 = frames.copy()
+    changed0[:, 0] = changed0[:, 0][..., ::-1]
+    out3 = _forward(2)(params, jnp.asarray(changed0))
+    assert np.abs(np.asarray(out3.world_points)[:, 2:] - np.asarray(out.world_points)[:, 2:]).max() > 1e-3
+
+
+def _reference_regression(pred, gt, mask, conf, gamma=1.0, alpha=0.2, scales=4):
+    """Plain loops: VGGT's confidence-weighted regression and multi-scale gradient terms."""
+    n, h, w, c = pred.shape
+    err = np.linalg.norm(pred - gt, axis=-1)
+    conf_term = [gamma * err[i, y, x] * conf[i, y, x] - alpha * np.log(conf[i, y, x])
+                 for i in range(n) for y in range(h) for x in range(w) if mask[i, y, x]]
+    grad_total = 0.0
+    for k in range(scales):
+        st = 2 ** k
+        p, g, m, cf = pred[:, ::st, ::st], gt[:, ::st, ::st], mask[:, ::st, ::st], conf[:, ::st, ::st]
+        d = (p - g) * m[..., None]
+        total, hh, ww = 0.0, p.shape[1], p.shape[2]
+        for i in range(n):
+            for y in range(hh):
+                for x in range(ww):
+                    for ch in range(c):
+                        if x + 1 < ww:
+                            gx = min(abs(d[i, y, x + 1, ch] - d[i, y, x, ch]), 100.0) * m[i, y, x + 1] * m[i, y, x]
+                            total += gamma * gx * cf[i, y, x + 1] - alpha * np.log(cf[i, y, x + 1])
+                        if y + 1 < hh:
+                            gy = min(abs(d[i, y + 1, x, ch] - d[i, y, x, ch]), 100.0) * m[i, y + 1, x] * m[i, y, x]
+                            total += gamma * gy * cf[i, y + 1, x] - alpha * np.log(cf[i, y + 1, x])
+        grad_total += total / max(m.sum() * c, 1)
+    return {"conf": np.mean(conf_term), "reg": err[mask].mean(), "grad": grad_total / scales}
+
+
+def test_regression_loss_matches_plain_reference():
+    rng = np.random.default_rng(0)
+    pred, gt = rng.normal(size=(2, 9, 7, 3)), rng.normal(size=(2, 9, 7, 3))
+    mask = rng.random((2, 9, 7)) > 0.3
+    conf = 1.0 + rng.exponential(size=(2, 9, 7))
+    got = losses.regression_loss(jnp.asarray(pred, jnp.float32), jnp.asarray(gt, jnp.float32), jnp.asarray(mask),
+                                 jnp.asarray(conf, jnp.float32), losses.LossConfig())
+    want = _reference_regression(pred, gt, mask, conf)
+    for k in want:
+        np.testing.assert_allclose(float(got[k]), want[k], rtol=1e-5, err_msg=k)
+    cam = losses.camera_loss(jnp.asarray(pred[..., :3].reshape(2, -1, 9)), jnp.asarray(gt[..., :3].reshape(2, -1, 9)),
+                             losses.LossConfig())
+    d = np.abs(pred[..., :3].reshape(2, -1, 9) - gt[..., :3].reshape(2, -1, 9))
+    np.testing.assert_allclose(float(cam["camera"]), d[..., :3].mean() + d[..., 3:7].mean() + 0.5 * d[..., 7:].mean(),
+                               rtol=1e-5)
+
+
+def test_train_step_lowers_loss_on_fixed_batch():
+    optimizer, step = train_step_for(CFG)
+    params = init_params(CFG.model, 0)
+    state = optimizer.init(params)
+    batch = Batch(*(jnp.asarray(x) for x in make_batch(CFG.data, 0)))
+    first = None
+    for _ in range(4):
+        params, state, metrics = step(params, state, batch)
+        first = float(metrics["objective"]) if first is None else first
+    params, state, metrics = step(params, state, batch)
+    assert np.isfinite(float(metrics["objective"])) and float(metrics["grad_norm"]) > 0
+    assert float(metrics["objective"]) < first - 0.05 * abs(first), (first, float(metrics["objective"]))
+
+
+class _Killed(Exception):
+    pass
+
+
+def _kill_at(step):
+    def log(msg):
+        if msg.startswith(f"step {step}/"):
+            raise _Killed(msg)
+    return log
+
+
+def test_killed_run_resumes_to_the_uninterrupted_result(tmp_path):
+    whole = train(CFG, tmp_path / "whole", log=lambda _: None, log_every=1)
+    with pytest.raises(_Killed):  # killed after step 3; its last checkpoint is step 2
+        train(CFG, tmp_path / "piece", log=_kill_at(3), log_every=1)
+    assert not (tmp_path / "piece" / "final").exists()
+    with pytest.raises(FileExistsError, match="--resume"):
+        train(CFG, tmp_path / "piece")
+    with pytest.raises(ValueError, match="steps"):
+        train(TrainConfig(**{**CFG.__dict__, "steps": 5}), tmp_path / "piece", resume=True)
+    messages = []
+    resumed = train(CFG, tmp_path / "piece", resume=True, log=messages.append, log_every=1)
+    assert messages[0].startswith("resumed at step 2")
+    a, b = stac_jax.load(whole.final), stac_jax.load(resumed.final)
+    for x, y in zip(jax.tree.leaves(a.params), jax.tree.leaves(b.params)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    log = json.loads((tmp_path / "piece" / "log.json").read_text())["entries"]
+    assert [e["step"] for e in log] == [1, 2, 3, 4]
+    assert [e["objective"] for e in log] == [e["objective"] for e in whole.log]
+    # the trained export streams (and equals the training forward on a held-out sequence)
+    frames = make_batch(DataConfig(batch=1, frames=4, height=H, width=W), 0, Split.HELD_OUT).images
+    streamed = _stream(b.params, frames[0], chunk=2)
+    out = _forward(2)(b.params, jnp.asarray(frames))
+    assert all(np.isfinite(v).all() for v in streamed.values())
+    np.testing.assert_allclose(np.asarray(out.depth)[0], streamed["depth"], rtol=2e-4, atol=2e-4)
