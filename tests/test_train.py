@@ -19,6 +19,7 @@ from stac_jax.checkpoint import Model
 from stac_jax.eval.synthetic.training import Split
 from stac_jax.model.vggt import CausalVGGT
 from stac_jax.train import losses
+from stac_jax.train.cli import main as cli_main
 from stac_jax.train.data import Batch, DataConfig, make_batch
 from stac_jax.train.forward import causal_forward
 from stac_jax.train.loop import TrainConfig, init_params, train, train_step_for
@@ -102,13 +103,14 @@ def test_regression_loss_matches_plain_reference():
     pred, gt = rng.normal(size=(2, 9, 7, 3)), rng.normal(size=(2, 9, 7, 3))
     mask = rng.random((2, 9, 7)) > 0.3
     conf = 1.0 + rng.exponential(size=(2, 9, 7))
-    got = losses.regression_loss(jnp.asarray(pred, jnp.float32), jnp.asarray(gt, jnp.float32), jnp.asarray(mask),
-                                 jnp.asarray(conf, jnp.float32), losses.LossConfig())
+    loss = jax.jit(functools.partial(losses.regression_loss, cfg=losses.LossConfig()))
+    got = loss(jnp.asarray(pred, jnp.float32), jnp.asarray(gt, jnp.float32), jnp.asarray(mask),
+               jnp.asarray(conf, jnp.float32))
     want = _reference_regression(pred, gt, mask, conf)
     for k in want:
         np.testing.assert_allclose(float(got[k]), want[k], rtol=1e-5, err_msg=k)
-    cam = losses.camera_loss(jnp.asarray(pred[..., :3].reshape(2, -1, 9)), jnp.asarray(gt[..., :3].reshape(2, -1, 9)),
-                             losses.LossConfig())
+    cam = jax.jit(functools.partial(losses.camera_loss, cfg=losses.LossConfig()))(
+        jnp.asarray(pred[..., :3].reshape(2, -1, 9)), jnp.asarray(gt[..., :3].reshape(2, -1, 9)))
     d = np.abs(pred[..., :3].reshape(2, -1, 9) - gt[..., :3].reshape(2, -1, 9))
     np.testing.assert_allclose(float(cam["camera"]), d[..., :3].mean() + d[..., 3:7].mean() + 0.5 * d[..., 7:].mean(),
                                rtol=1e-5)
@@ -140,7 +142,11 @@ def _kill_at(step):
 
 
 def test_killed_run_resumes_to_the_uninterrupted_result(tmp_path):
-    whole = train(CFG, tmp_path / "whole", log=lambda _: None, log_every=1)
+    # the uninterrupted run through the command line (same config as CFG)
+    rc = cli_main(["--out", str(tmp_path / "whole"), "--steps", "4", "--model-size", "micro", "--frames", "2",
+                   "--height", str(H), "--width", str(W), "--lr", "2e-3", "--warmup", "0", "--checkpoint-every", "2"])
+    assert rc == 0
+    whole_log = json.loads((tmp_path / "whole" / "log.json").read_text())["entries"]
     with pytest.raises(_Killed):  # killed after step 3; its last checkpoint is step 2
         train(CFG, tmp_path / "piece", log=_kill_at(3), log_every=1)
     assert not (tmp_path / "piece" / "final").exists()
@@ -151,12 +157,12 @@ def test_killed_run_resumes_to_the_uninterrupted_result(tmp_path):
     messages = []
     resumed = train(CFG, tmp_path / "piece", resume=True, log=messages.append, log_every=1)
     assert messages[0].startswith("resumed at step 2")
-    a, b = stac_jax.load(whole.final), stac_jax.load(resumed.final)
+    a, b = stac_jax.load(tmp_path / "whole" / "final"), stac_jax.load(resumed.final)
     for x, y in zip(jax.tree.leaves(a.params), jax.tree.leaves(b.params)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     log = json.loads((tmp_path / "piece" / "log.json").read_text())["entries"]
     assert [e["step"] for e in log] == [1, 2, 3, 4]
-    assert [e["objective"] for e in log] == [e["objective"] for e in whole.log]
+    assert [e["objective"] for e in log] == [e["objective"] for e in whole_log]
     # the trained export streams (and equals the training forward on a held-out sequence)
     frames = make_batch(DataConfig(batch=1, frames=4, height=H, width=W), 0, Split.HELD_OUT).images
     streamed = _stream(b.params, frames[0], chunk=2)

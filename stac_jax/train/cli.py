@@ -1,0 +1,60 @@
+"""`python -m stac_jax.train`: train a small Causal-VGGT on randomised synthetic sequences.
+
+    python -m stac_jax.train --out runs/small --steps 3000 --model-size small --frames 8 --height 112 --width 112
+    python -m stac_jax.train --out runs/small --steps 3000 ... --resume        # continue a killed run
+
+Writes OUT/final (a stac_jax checkpoint: `stac_jax.load(OUT/final)`), OUT/log.json (losses per step) and
+resumable training state under OUT/state.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+
+from stac_jax.train.data import DataConfig
+from stac_jax.train.loop import DTYPES, TrainConfig, train
+from stac_jax.train.optim import OptimConfig
+from stac_jax.train.sizes import ModelSize
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="stac-jax train", description=__doc__.split("\n\n")[0])
+    p.add_argument("--out", required=True, help="run directory (created; must be empty unless --resume)")
+    p.add_argument("--steps", type=int, required=True, help="total optimiser steps of the run")
+    p.add_argument("--model-size", default="small", choices=[s.value for s in ModelSize])
+    p.add_argument("--frames", type=int, default=8, help="frames per training sequence (S)")
+    p.add_argument("--height", type=int, default=112, help="frame height, a multiple of 14")
+    p.add_argument("--width", type=int, default=112, help="frame width, a multiple of 14")
+    p.add_argument("--batch", type=int, default=1, help="sequences per step (B)")
+    p.add_argument("--chunk", type=int, default=1, help="frames per causal chunk (1 = frame-causal)")
+    p.add_argument("--lr", type=float, default=3e-4)
+    p.add_argument("--warmup", type=int, default=100, help="linear warmup steps before the cosine decay")
+    p.add_argument("--dtype", default="float32", choices=sorted(DTYPES), help="aggregator compute dtype")
+    p.add_argument("--remat", action="store_true", help="recompute activations in the backward pass")
+    p.add_argument("--data-seed", type=int, default=0)
+    p.add_argument("--init-seed", type=int, default=0)
+    p.add_argument("--checkpoint-every", type=int, default=50)
+    p.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
+                   help="checkpoint and stop after this long (resume later with --resume)")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        cfg = TrainConfig(size=ModelSize(args.model_size),
+                          data=DataConfig(batch=args.batch, frames=args.frames, height=args.height, width=args.width,
+                                          seed=args.data_seed),
+                          optim=OptimConfig(lr=args.lr, warmup_steps=args.warmup), steps=args.steps,
+                          chunk=args.chunk, dtype=args.dtype, remat=args.remat, init_seed=args.init_seed,
+                          checkpoint_every=args.checkpoint_every)
+        result = train(cfg, args.out, resume=args.resume, time_limit_s=args.time_limit)
+    except (ValueError, FileExistsError, FloatingPointError) as e:
+        print(f"stac-jax train: error: {e}", file=sys.stderr)
+        return 2
+    if result.final is None:
+        print(f"stopped at step {result.step}/{cfg.steps}; continue with --resume")
+    else:
+        print(f"wrote {result.final} (stac_jax.load) and {result.final.parent / 'log.json'}")
+    return 0

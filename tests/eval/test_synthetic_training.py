@@ -1,0 +1,74 @@
+"""Randomised synthetic training sequences: deterministic per seed, varied across seeds, exact ground truth,
+a held-out split; the VGGT normalisation and pose encoding of `stac_jax.train.data`."""
+import numpy as np
+import pytest
+
+from stac_jax.eval.synthetic import Scene, SceneConfig
+from stac_jax.eval.synthetic.training import HELD_OUT_START, Split, make_sequence, split_of, split_seed
+from stac_jax.model.geometry import pose_encoding_to_extri_intri, unproject_depth as unproject
+from stac_jax.train.data import DataConfig, extri_intri_to_pose_encoding, make_batch, normalise, sequence_seed
+
+S, HH, WW = 5, 28, 42
+
+
+def test_same_seed_same_sequence_other_seed_other_scene():
+    a, b, c = make_sequence(3, S, HH, WW), make_sequence(3, S, HH, WW), make_sequence(4, S, HH, WW)
+    for name in ("images", "depth", "world_points", "extrinsic", "intrinsic"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    assert np.abs(a.images - c.images).mean() > 0.05
+    assert not np.allclose(a.extrinsic, c.extrinsic)
+    assert a.images.shape == (S, HH, WW, 3) and a.images.dtype == np.float32
+    assert 0.0 <= a.images.min() and a.images.max() <= 1.0 and a.images.std() > 0.05
+
+
+@pytest.mark.parametrize("seed", [0, HELD_OUT_START + 11])
+def test_ground_truth_is_exact(seed):
+    seq = make_sequence(seed, S, HH, WW)
+    assert seq.valid.all()
+    for i in range(S):  # depth + K + extrinsic unproject to the world points
+        pts = unproject(seq.depth[i], seq.extrinsic[i], seq.intrinsic[i])
+        np.testing.assert_allclose(pts, seq.world_points[i], atol=2e-4)
+    k = seq.intrinsic[0]
+    assert k[0, 2] == WW / 2 and k[1, 2] == HH / 2 and k[0, 0] == k[1, 1]
+
+
+def test_textures_vary_and_the_default_texture_is_unchanged():
+    # a SceneConfig without a texture renders exactly as before the texture became a field
+    scene = Scene(SceneConfig(seed=2))
+    pts = np.array([[0.3, -1.2, 0.7], [2.0, 1.0, 2.5]])
+    tex = scene.config.texture
+    assert (tex.checker, tex.wave, tex.fine, tex.weights) == (0.25, 9.0, (23.0, 17.0, 29.0), (0.45, 0.3, 0.15, 0.1))
+    q = np.floor((pts + 0.1) / 0.25).astype(np.int64)
+    checker = (q.sum(axis=1) & 1).astype(np.float64)
+    wave = 0.5 + 0.5 * np.sin(np.einsum("ni,ni->n", pts, scene._pattern_dirs[[0, 1]]) * 9.0)
+    fine = 0.5 + 0.5 * np.sin(pts[:, 0] * 23.0 + pts[:, 1] * 17.0 + pts[:, 2] * 29.0)
+    want = np.clip(scene.colours[[0, 1]] * (0.45 + 0.3 * checker + 0.15 * wave + 0.1 * fine)[:, None], 0, 1)
+    np.testing.assert_allclose(scene.shade(pts, np.array([0, 1])), want)
+
+
+def test_splits_are_disjoint_seed_ranges():
+    assert split_seed(Split.TRAIN, 5) == 5 and split_seed(Split.HELD_OUT, 5) == HELD_OUT_START + 5
+    assert split_of(HELD_OUT_START - 1) is Split.TRAIN and split_of(HELD_OUT_START) is Split.HELD_OUT
+    cfg = DataConfig(batch=3, frames=2, height=28, width=28, seed=7)
+    train_seeds = {sequence_seed(cfg, step, slot) for step in range(50) for slot in range(3)}
+    assert len(train_seeds) == 150 and max(train_seeds) < HELD_OUT_START
+    assert min(sequence_seed(cfg, s, 0, Split.HELD_OUT) for s in range(50)) >= HELD_OUT_START
+    with pytest.raises(ValueError, match="seed"):
+        make_sequence(-1, 2, 28, 28)
+
+
+def test_normalisation_first_camera_identity_mean_distance_one():
+    seq = make_sequence(9, S, HH, WW)
+    depth, pts, extr, scale = normalise(seq)
+    np.testing.assert_allclose(extr[0], np.eye(3, 4), atol=1e-6)
+    np.testing.assert_allclose(np.linalg.norm(pts, axis=-1).mean(), 1.0, rtol=1e-5)
+    np.testing.assert_allclose(depth, seq.depth / scale, rtol=1e-6)
+    for i in range(S):  # normalised depth + cameras still unproject to the normalised points
+        np.testing.assert_allclose(unproject(depth[i], extr[i], seq.intrinsic[i]), pts[i], atol=1e-4)
+    # the pose encoding decodes (with the model's decoder) back to the normalised cameras
+    enc = extri_intri_to_pose_encoding(extr, seq.intrinsic, (HH, WW))
+    e, k = pose_encoding_to_extri_intri(enc, (HH, WW))
+    np.testing.assert_allclose(np.asarray(e), extr, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(k), seq.intrinsic, rtol=1e-5)
+    batch = make_batch(DataConfig(batch=2, frames=S, height=HH, width=WW), 3)
+    assert batch.images.shape == (2, S, HH, WW, 3) and batch.pose_enc.shape == (2, S, 9)
