@@ -68,12 +68,6 @@ class TrainConfig:
         d["size"] = self.size.value
         return d
 
-    @classmethod
-    def from_dict(cls, d: dict) -> "TrainConfig":
-        d = dict(d)
-        return cls(data=DataConfig(**d.pop("data")), optim=OptimConfig(**d.pop("optim")),
-                   loss=LossConfig(**d.pop("loss")), **d)
-
 
 _TOKEN_STD = {"pos_embed": 0.02, "cls_token": 1e-6, "register_tokens": 1e-6, "camera_token": 1e-6,
               "register_token": 1e-6, "mask_token": 0.0, "empty_pose_tokens": 0.0}

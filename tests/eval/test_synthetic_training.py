@@ -72,3 +72,16 @@ def test_normalisation_first_camera_identity_mean_distance_one():
     np.testing.assert_allclose(np.asarray(k), seq.intrinsic, rtol=1e-5)
     batch = make_batch(DataConfig(batch=2, frames=S, height=HH, width=WW), 3)
     assert batch.images.shape == (2, S, HH, WW, 3) and batch.pose_enc.shape == (2, S, 9)
+
+
+def test_camera_paths_range_from_short_arcs_to_closed_loops():
+    swept = []
+    for seed in range(40):
+        seq = make_sequence(seed, 8, 14, 14)
+        centres = -np.einsum("sji,sj->si", seq.extrinsic[:, :, :3], seq.extrinsic[:, :, 3])  # -R^T t
+        polar = np.unwrap(np.arctan2(centres[:, 1], centres[:, 0]))
+        steps = np.abs(np.diff(polar))
+        assert steps.min() > np.deg2rad(0.5) and steps.max() < np.deg2rad(90)
+        swept.append(abs(polar[-1] - polar[0]))
+    # video-like arcs, and loops whose last view comes back to within ~70° of the first (a revisit)
+    assert min(swept) < np.pi / 2 and max(swept) > 1.6 * np.pi

@@ -1,9 +1,9 @@
 """Randomised synthetic training sequences: a new room, texture, camera loop and photometric jitter per seed.
 
 `make_sequence(seed, frames, height, width)` is a pure function of its arguments: the seed picks the room size,
-box layout and colours, the texture, the field of view, a looping camera path (an ellipse of random radii,
-height, direction and phase, 1–2 turns, with a bob and a pan) and the lighting/colour jitter (per-sequence gain,
-gamma and per-channel tint, per-frame flicker, pixel noise). Ground truth is exact: z-depth, world points,
+box layout and colours, the texture, the field of view, a camera path on an ellipse (random radii, height,
+direction and phase, 3–60° per frame so longer sequences close the loop, with a bob and a pan) and the
+lighting/colour jitter (per-sequence gain, gamma and per-channel tint, per-frame flicker, pixel noise). Ground truth is exact: z-depth, world points,
 OpenCV world-to-camera extrinsics and intrinsics (principal point at the image centre, as the model's pose
 encoding assumes). Seeds below `HELD_OUT_START` are the training split, seeds from it on are held out.
 
@@ -65,15 +65,19 @@ def random_scene_config(rng: np.random.Generator, seed: int) -> SceneConfig:
 
 
 def random_loop(rng: np.random.Generator, config: SceneConfig, num_frames: int) -> np.ndarray:
-    """[S, 4, 4] OpenCV c2w: 1–2 turns round an ellipse inside the free space, looking across the room."""
+    """[S, 4, 4] OpenCV c2w on an ellipse inside the free space, looking across the room.
+
+    The camera moves 3–60° round the ellipse per frame (log-uniform), so short sequences are video-like arcs and
+    sequences of 8+ frames at the larger steps close the loop (revisit where they started); random radii,
+    height, direction, phase, bob and pan.
+    """
     lx, ly = config.room_half
     a, b = rng.uniform(0.45, 0.7) * lx, rng.uniform(0.45, 0.7) * ly
     height = rng.uniform(1.0, min(1.8, config.room_height - 0.5))
-    turns = rng.uniform(1.0, 2.0)
-    sign = rng.choice([-1.0, 1.0])
+    step = np.deg2rad(np.exp(rng.uniform(np.log(3.0), np.log(60.0)))) * rng.choice([-1.0, 1.0])
     phase = rng.uniform(0, 2 * np.pi)
     bob, pan, look_z = rng.uniform(0.0, 0.25), rng.uniform(0.0, 0.7), rng.uniform(0.3, 1.2)
-    theta = phase + sign * 2 * np.pi * turns * np.arange(num_frames) / num_frames
+    theta = phase + step * np.arange(num_frames)
     out = np.empty((num_frames, 4, 4))
     for i, th in enumerate(theta):
         eye = np.array([a * np.cos(th), b * np.sin(th), height + bob * np.sin(3 * th)])
