@@ -19,16 +19,15 @@ import numpy as np
 
 from stac_jax.eval.synthetic.training import make_sequence
 from stac_jax.train.data import Batch, DataConfig, make_batch
-from stac_jax.train.loop import TrainConfig, init_params, train_step_for
+from stac_jax.train.loop import TrainConfig, fresh_state, train_step_for
 from stac_jax.train.optim import OptimConfig
 from stac_jax.train.sizes import ModelSize
 
 
 def time_size(size: ModelSize, data: DataConfig, steps: int, chunk: int, remat: bool) -> dict:
     cfg = TrainConfig(size=size, data=data, optim=OptimConfig(warmup_steps=0), steps=1000, chunk=chunk, remat=remat)
-    optimizer, step = train_step_for(cfg)
-    params = init_params(cfg.model, 0)
-    state = optimizer.init(params)
+    _, step = train_step_for(cfg)
+    params, state = fresh_state(cfg)
     batches = [Batch(*(jnp.asarray(x) for x in make_batch(data, i))) for i in range(steps + 1)]
     t0 = time.perf_counter()
     compiled = step.lower(params, state, batches[0]).compile()

@@ -22,7 +22,7 @@ from stac_jax.train import losses
 from stac_jax.train.cli import main as cli_main
 from stac_jax.train.data import Batch, DataConfig, make_batch
 from stac_jax.train.forward import causal_forward
-from stac_jax.train.loop import TrainConfig, init_params, train, train_step_for
+from stac_jax.train.loop import TrainConfig, fresh_state, init_params, train, train_step_for
 from stac_jax.train.optim import OptimConfig
 from stac_jax.train.sizes import ModelSize, model_config
 
@@ -117,9 +117,8 @@ def test_regression_loss_matches_plain_reference():
 
 
 def test_train_step_lowers_loss_on_fixed_batch():
-    optimizer, step = train_step_for(CFG)
-    params = init_params(CFG.model, 0)
-    state = optimizer.init(params)
+    _, step = train_step_for(CFG)
+    params, state = fresh_state(CFG)
     batch = Batch(*(jnp.asarray(x) for x in make_batch(CFG.data, 0)))
     first = None
     for _ in range(4):
@@ -128,6 +127,7 @@ def test_train_step_lowers_loss_on_fixed_batch():
     params, state, metrics = step(params, state, batch)
     assert np.isfinite(float(metrics["objective"])) and float(metrics["grad_norm"]) > 0
     assert float(metrics["objective"]) < first - 0.05 * abs(first), (first, float(metrics["objective"]))
+    assert step._cache_size() == 1  # one compiled train step (train() below reuses it)
 
 
 class _Killed(Exception):
@@ -156,6 +156,7 @@ def test_killed_run_resumes_to_the_uninterrupted_result(tmp_path):
         train(TrainConfig(**{**CFG.__dict__, "steps": 5}), tmp_path / "piece", resume=True)
     messages = []
     resumed = train(CFG, tmp_path / "piece", resume=True, log=messages.append, log_every=1)
+    assert train_step_for(CFG)[1]._cache_size() == 1  # fresh, killed and resumed runs share one compiled step
     assert messages[0].startswith("resumed at step 2")
     a, b = stac_jax.load(tmp_path / "whole" / "final"), stac_jax.load(resumed.final)
     for x, y in zip(jax.tree.leaves(a.params), jax.tree.leaves(b.params)):

@@ -113,6 +113,14 @@ def train_step_for(cfg: TrainConfig):
     return _STEP_CACHE[key]
 
 
+def fresh_state(cfg: TrainConfig):
+    """(params, optimiser state) at step 0, committed to the default device like restored ones, so fresh and
+    resumed runs share one compiled step (uncommitted arrays would compile it a second time)."""
+    optimizer, _ = train_step_for(cfg)
+    params = init_params(cfg.model, cfg.init_seed)
+    return jax.device_put((params, optimizer.init(params)), jax.devices()[0])
+
+
 def make_train_step(cfg: TrainConfig, optimizer):
     """jitted (params, opt_state, batch) -> (params, opt_state, metrics); params and state donated."""
     model = CausalVGGT(cfg.model, DTYPES[cfg.dtype])
@@ -188,8 +196,7 @@ def train(cfg: TrainConfig, out, resume: bool = False, time_limit_s: float | Non
     lr_at = schedule(cfg.optim, cfg.steps)
     options = ocp.CheckpointManagerOptions(max_to_keep=cfg.keep, enable_async_checkpointing=False)
     with ocp.CheckpointManager(out / "state", options=options) as manager:
-        params = init_params(cfg.model, cfg.init_seed)
-        opt_state = optimizer.init(params)
+        params, opt_state = fresh_state(cfg)
         start = 0
         latest = manager.latest_step() if resume else None
         if latest is not None:
