@@ -1,4 +1,4 @@
-"""`stac-jax` command line: reconstruct | view | eval."""
+"""`stac-jax` command line: reconstruct | view | eval | train."""
 from __future__ import annotations
 
 import argparse
@@ -90,11 +90,17 @@ def _run_view(args) -> int:
 
 
 def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["train"]:  # its own parser (stac_jax/train/cli.py)
+        from stac_jax.train.cli import main as train_main
+
+        return train_main(argv[1:])
     ap = argparse.ArgumentParser(prog="stac-jax", description="STAC streaming 3D reconstruction in JAX")
     ap.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
     sub = ap.add_subparsers(dest="command", required=True)
     _add_reconstruct(sub)
     _add_view(sub)
+    sub.add_parser("train", help="train a small Causal-VGGT on synthetic scenes (`stac-jax train --help`)")
     try:
         from stac_jax.eval.harness import add_eval_subparser, run_eval_cli
     except ImportError:

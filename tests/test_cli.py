@@ -208,3 +208,12 @@ def test_version(capsys):
     with pytest.raises(SystemExit) as e:
         main(["--version"])
     assert e.value.code == 0 and capsys.readouterr().out.startswith("stac-jax 0.")
+
+
+def test_train_subcommand_reaches_the_training_cli(capsys):
+    from stac_jax.cli import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["train", "--help"])
+    assert e.value.code == 0
+    assert "usage: stac-jax train" in capsys.readouterr().out
