@@ -45,8 +45,10 @@ class Aggregator(nn.Module):
     impl: AttentionImpl = AttentionImpl.AUTO
 
     @nn.compact
-    def __call__(self, images, is_first, context: GlobalContext, need_colsum: bool = False) -> AggregatorOut:
-        """images [B, S, H, W, 3] in [0, 1]; is_first [B, S] bool: frame uses the first-frame token slot."""
+    def __call__(self, images, is_first, context: GlobalContext, need_colsum: bool = False,
+                 frame_valid=None) -> AggregatorOut:
+        """images [B, S, H, W, 3] in [0, 1]; is_first [B, S] bool: frame uses the first-frame token slot;
+        frame_valid [B, S] bool or None: invalid frames are masked out as global keys and colsum queries."""
         cfg = self.cfg
         b, s, hh, ww, _ = images.shape
         h, w = hh // cfg.patch_size, ww // cfg.patch_size
@@ -65,6 +67,7 @@ class Aggregator(nn.Module):
         p = tokens.shape[1]
         pos = patch_positions(h, w, cfg.patch_start_idx)  # [P, 2]
         pos_global = jnp.tile(pos, (s, 1))  # [S*P, 2]: no temporal position
+        token_valid = None if frame_valid is None else jnp.repeat(frame_valid.astype(bool), p, axis=1)  # [B, S*P]
 
         layers, ks, vs, colsums = [], [], [], []
         for i in range(cfg.depth):
@@ -74,7 +77,8 @@ class Aggregator(nn.Module):
             g = tokens.reshape(b, s * p, c)
             ctx = (context.k[i], context.v[i], context.bias[i])
             g, (k, v), colsum = Block(c, cfg.num_heads, cfg.mlp_ratio, 1e-5, True, cfg.rope_freq, self.dtype,
-                                      self.impl, name=f"global_blocks_{i}")(g, pos_global, ctx, need_colsum)
+                                      self.impl, name=f"global_blocks_{i}")(g, pos_global, ctx, need_colsum,
+                                                                                 token_valid)
             ks.append(k)
             vs.append(v)
             colsums.append(colsum)

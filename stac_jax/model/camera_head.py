@@ -38,9 +38,12 @@ class CameraHead(nn.Module):
     impl: AttentionImpl = AttentionImpl.AUTO
 
     @nn.compact
-    def __call__(self, cam_tokens, context: CameraContext) -> CameraOut:
-        """cam_tokens [B, S, 2C] (camera token of each frame, last aggregator layer)."""
+    def __call__(self, cam_tokens, context: CameraContext, frame_valid=None) -> CameraOut:
+        """cam_tokens [B, S, 2C] (camera token of each frame, last aggregator layer); frame_valid [B, S] bool or
+        None: invalid frames are masked out as keys of the trunk attention."""
         b, s, _ = cam_tokens.shape
+        own_bias = (jnp.zeros((b, s), F32) if frame_valid is None
+                    else jnp.where(frame_valid, 0.0, -jnp.inf).astype(F32))  # [B, S] the chunk's own keys
         hc = self.num_heads
         empty = self.param("empty_pose_tokens", nn.initializers.zeros, (1, 1, 9), F32)
         embed_pose = nn.Dense(self.dim, param_dtype=F32, name="embed_pose")
@@ -64,11 +67,11 @@ class CameraHead(nn.Module):
                     if it:  # earlier iterations of this chunk were appended to the same cache
                         ck = jnp.concatenate([ck] + [all_k[j][l] for j in range(it)], axis=1)
                         cv = jnp.concatenate([cv] + [all_v[j][l] for j in range(it)], axis=1)
-                        cb = jnp.concatenate([cb, jnp.zeros((b, it * s), F32)], axis=1)
+                        cb = jnp.concatenate([cb] + [own_bias] * it, axis=1)
                 else:
                     ck, cv, cb = context.k[it, l], context.v[it, l], context.bias[it]
                 bias = jnp.broadcast_to(cb[:, None, :], (b, hc, cb.shape[-1]))
-                x, (k, v), _ = block(x, None, (ck, cv, bias))
+                x, (k, v), _ = block(x, None, (ck, cv, bias), token_valid=frame_valid)
                 it_k.append(k)
                 it_v.append(v)
             all_k.append(it_k)

@@ -78,7 +78,8 @@ class Attention(nn.Module):
 
     Without `context` it attends within x. With `context = (k_ctx [B, C, H, D], v_ctx, bias [B, H, C])` the queries
     attend to the context and to x's own keys (bias 0), and the call also returns x's keys (post-norm, post-RoPE)
-    and values for caching, and optionally the per-key column sums over [C + N].
+    and values for caching, and optionally the per-key column sums over [C + N]. `token_valid [B, N]` bool
+    (context calls only) masks invalid tokens out as keys (bias -inf) and out of the column sums as queries.
     """
 
     dim: int
@@ -89,7 +90,7 @@ class Attention(nn.Module):
     impl: AttentionImpl = AttentionImpl.AUTO  # implementation of the context (cache) attention
 
     @nn.compact
-    def __call__(self, x, pos=None, context=None, need_colsum: bool = False):
+    def __call__(self, x, pos=None, context=None, need_colsum: bool = False, token_valid=None):
         b, n, _ = x.shape
         h, d = self.num_heads, self.dim // self.num_heads
         qkv = nn.Dense(3 * self.dim, dtype=self.dtype, param_dtype=F32, name="qkv")(x)
@@ -108,8 +109,11 @@ class Attention(nn.Module):
             k_ctx, v_ctx, bias_ctx = context
             keys = jnp.concatenate([k_ctx.astype(k.dtype), k], axis=1)  # [B, C + N, H, D]
             vals = jnp.concatenate([v_ctx.astype(v.dtype), v], axis=1)
-            bias = jnp.concatenate([bias_ctx.astype(F32), jnp.zeros((b, h, n), F32)], axis=-1)
-            o, _, colsum = biased_attention(q, keys, vals, bias, return_colsum=need_colsum, impl=self.impl)
+            own = jnp.zeros((b, h, n), F32) if token_valid is None else jnp.broadcast_to(
+                jnp.where(token_valid, 0.0, -jnp.inf).astype(F32)[:, None, :], (b, h, n))  # [B, H, N]
+            bias = jnp.concatenate([bias_ctx.astype(F32), own], axis=-1)
+            o, _, colsum = biased_attention(q, keys, vals, bias, q_mask=token_valid, return_colsum=need_colsum,
+                                            impl=self.impl)
         o = nn.Dense(self.dim, dtype=self.dtype, param_dtype=F32, name="proj")(o.reshape(b, n, self.dim))
         return o, (k, v), colsum
 
@@ -127,10 +131,10 @@ class Block(nn.Module):
     impl: AttentionImpl = AttentionImpl.AUTO
 
     @nn.compact
-    def __call__(self, x, pos=None, context=None, need_colsum: bool = False):
+    def __call__(self, x, pos=None, context=None, need_colsum: bool = False, token_valid=None):
         y = layer_norm(self.norm_eps, "norm1")(x).astype(self.dtype)
         y, kv, colsum = Attention(self.dim, self.num_heads, self.qk_norm, self.rope_base, self.dtype, self.impl, name="attn")(
-            y, pos, context, need_colsum)
+            y, pos, context, need_colsum, token_valid)
         x = x + LayerScale(self.dim, name="ls1")(y)
         y = layer_norm(self.norm_eps, "norm2")(x).astype(self.dtype)
         y = Mlp(int(self.dim * self.mlp_ratio), self.dim, self.dtype, name="mlp")(y)
