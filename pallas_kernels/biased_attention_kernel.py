@@ -99,11 +99,12 @@ def _logits(q, k, bias, *, scale, precision):
     return s * scale + bias
 
 
-def _forward_kernel(q_ref, k_ref, v_ref, bias_ref, out_ref, lse_ref, *, scale, block_k, dense,
+def _forward_kernel(q_ref, k_ref, v_ref, bias_ref, kv_len_ref, out_ref, lse_ref, *, scale, block_k, dense,
                     precision):
-    """q_ref [bq, Dp]; k_ref, v_ref [Sp, Dp]; bias_ref [Sp] or [bq, Sp]; out_ref [bq, Dp]; lse_ref [bq]."""
+    """q_ref [bq, Dp]; k_ref, v_ref [Sp, Dp]; bias_ref [Sp] or [bq, Sp]; kv_len_ref [1] int32 (keys from
+    kv_len on are absent: their blocks are skipped); out_ref [bq, Dp]; lse_ref [bq]."""
     block_q, head_dim = q_ref.shape
-    num_k_blocks = k_ref.shape[0] // block_k
+    num_k_blocks = jnp.minimum(k_ref.shape[0] // block_k, (kv_len_ref[0] + block_k - 1) // block_k)
     q = q_ref[...]
 
     def body(j, carry):
@@ -154,7 +155,7 @@ def _colsum_kernel(q_ref, k_ref, bias_ref, lse_ref, w_ref, colsum_ref, *, scale,
 # Wrapper.
 
 
-def _forward(q, k, v, bias, *, scale, blocks, interpret, precision):
+def _forward(q, k, v, bias, kv_len, *, scale, blocks, interpret, precision):
     b, tp, h, dp = q.shape
     sp = k.shape[1]
     dense = bias.ndim == 4
@@ -173,6 +174,7 @@ def _forward(q, k, v, bias, *, scale, blocks, interpret, precision):
             pl.BlockSpec((None, sp, None, dp), lambda i, bi, hi: (bi, 0, hi, 0)),
             pl.BlockSpec((None, sp, None, dp), lambda i, bi, hi: (bi, 0, hi, 0)),
             bias_spec,
+            pl.BlockSpec((1,), lambda i, bi, hi: (0,)),
         ],
         out_specs=[
             pl.BlockSpec((None, bq, None, dp), lambda i, bi, hi: (bi, i, hi, 0)),
@@ -185,7 +187,7 @@ def _forward(q, k, v, bias, *, scale, blocks, interpret, precision):
         compiler_params=_backend.compiler_params(blocks.num_warps, blocks.num_stages),
         interpret=interpret,
         name="stac_biased_attention_fwd",
-    )(q, k, v, bias)
+    )(q, k, v, bias, kv_len)
 
 
 def _colsum(q, k, bias, lse, weights, *, scale, blocks, interpret, precision):
@@ -218,9 +220,14 @@ def _colsum(q, k, bias, lse, weights, *, scale, blocks, interpret, precision):
 
 
 @functools.partial(jax.jit, static_argnames=("scale", "blocks", "interpret", "return_colsum"))
-def _biased_attention(q, k, v, bias, weights, *, scale, blocks, interpret, return_colsum):
+def _biased_attention(q, k, v, bias, weights, kv_len, *, scale, blocks, interpret, return_colsum):
     b, t, h, d = q.shape
     s = k.shape[1]
+    if kv_len is None:
+        kv_len = jnp.int32(s)
+    else:  # keys from kv_len on are absent everywhere (colsum pass too); the forward pass skips their blocks
+        kv_len = jnp.clip(jnp.asarray(kv_len, jnp.int32), 0, s)
+        bias = jnp.where(jnp.arange(s) < kv_len, bias, -jnp.inf)
     blocks = blocks.fitted(t, s)
     tp = _round_up(t, max(blocks.block_q, blocks.block_q_colsum))
     sp = _round_up(s, max(blocks.block_k, blocks.block_k_colsum))
@@ -237,7 +244,7 @@ def _biased_attention(q, k, v, bias, weights, *, scale, blocks, interpret, retur
     else:  # [B, H, S]
         bias_p = jnp.pad(bias, ((0, 0), (0, 0), (0, pad_s)), constant_values=-jnp.inf)
 
-    out_p, lse_p = _forward(q_p, k_p, v_p, bias_p, scale=scale, blocks=blocks,
+    out_p, lse_p = _forward(q_p, k_p, v_p, bias_p, kv_len.reshape(1), scale=scale, blocks=blocks,
                             interpret=interpret, precision=precision)
     out = out_p[:, :t, :, :d]
     lse = lse_p[:, :, :t]
@@ -253,7 +260,7 @@ def _biased_attention(q, k, v, bias, weights, *, scale, blocks, interpret, retur
 
 
 def biased_attention(q, k, v, bias=None, *, scale=None, q_mask=None, return_colsum=True,
-                     block_sizes: BlockSizes | None = None, interpret: bool = False):
+                     block_sizes: BlockSizes | None = None, interpret: bool = False, kv_len=None):
     """Biased attention with per-key column sums, as a Pallas (Triton) kernel.
 
     q [B, T, H, D]; k, v [B, S, H, D] (float32 / bfloat16 / float16, one dtype);
@@ -262,6 +269,8 @@ def biased_attention(q, k, v, bias=None, *, scale=None, q_mask=None, return_cols
     Returns out [B, T, H, D] (q's dtype), lse [B, H, T] (float32, natural log),
     colsum [B, H, S] (float32) or None when `return_colsum=False`.
     `interpret=True` runs the same kernels on the CPU (slow; for tests).
+    `kv_len` ([] int array, traced is fine): keys at index >= kv_len are absent (as with bias -inf) and the
+    forward pass does not visit their blocks, so a partly filled cache costs what its filled part costs.
     """
     if block_sizes is None:
         block_sizes = BlockSizes()
@@ -270,5 +279,7 @@ def biased_attention(q, k, v, bias=None, *, scale=None, q_mask=None, return_cols
     if not isinstance(interpret, bool):
         raise TypeError(f"interpret must be a bool, got {type(interpret).__name__}")
     x = check_inputs(q, k, v, bias, scale=scale, q_mask=q_mask)
-    return _biased_attention(x.q, x.k, x.v, x.bias, x.weights, scale=x.scale, blocks=block_sizes,
+    if kv_len is not None and getattr(kv_len, "ndim", 0) != 0:
+        raise ValueError(f"kv_len must be a scalar, got shape {kv_len.shape}")
+    return _biased_attention(x.q, x.k, x.v, x.bias, x.weights, kv_len, scale=x.scale, blocks=block_sizes,
                              interpret=interpret, return_colsum=bool(return_colsum))

@@ -30,6 +30,7 @@ from pallas_kernels import _backend
 from pallas_kernels import biased_attention as pallas_biased_attention
 from pallas_kernels.checks import check_inputs
 from pallas_kernels.reference import attend_block
+from stac_jax.context_attention import filled_length, xla_context_attention
 
 DEFAULT_QUERY_CHUNK = 512
 
@@ -122,3 +123,24 @@ def biased_attention(q, k, v, bias, *, scale=None, q_mask=None, return_colsum=Tr
     return pallas_biased_attention(q, k, v, bias, scale=scale, q_mask=q_mask,
                                    return_colsum=return_colsum, block_sizes=block_sizes,
                                    interpret=chosen is AttentionImpl.PALLAS_INTERPRET)
+
+
+def context_attention(q, own, ctx, *, impl: AttentionImpl = AttentionImpl.AUTO, key_block: int | None = None):
+    """Queries q [B, T, H, D] over their own keys `own = (k, v [B, N, H, D], bias [B, H, N])` and the cache `ctx`
+    (a `CacheView`), attending only to the cache's filled blocks; returns out [B, T, H, D] (no lse, no colsum).
+
+    See `stac_jax/context_attention.py`. XLA: blocked online softmax; Pallas: own keys first, then the cache,
+    with the kernel's key loop stopped at N + the cache's filled length.
+    """
+    chosen = resolve_impl(impl)
+    if chosen is AttentionImpl.XLA:
+        return xla_context_attention(q, own, ctx, key_block=key_block)
+    k_ctx, v_ctx, bias_ctx = ctx.layer_arrays()
+    k_own, v_own, bias_own = own
+    keys = jnp.concatenate([k_own, k_ctx.astype(k_own.dtype)], axis=1)  # [B, N + C, H, D]: own keys first
+    vals = jnp.concatenate([v_own, v_ctx.astype(v_own.dtype)], axis=1)
+    bias = jnp.concatenate([bias_own.astype(jnp.float32), bias_ctx.astype(jnp.float32)], axis=-1)
+    kv_len = k_own.shape[1] + filled_length(bias_ctx)
+    out, _, _ = pallas_biased_attention(q, keys, vals, bias, return_colsum=False, kv_len=kv_len,
+                                        interpret=chosen is AttentionImpl.PALLAS_INTERPRET)
+    return out

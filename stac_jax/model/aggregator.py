@@ -13,6 +13,7 @@ import jax.numpy as jnp
 
 from stac_jax.attention import AttentionImpl
 from stac_jax.config import ModelConfig
+from stac_jax.context_attention import CacheView
 from stac_jax.model.encoder import DinoEncoder, normalize_images
 from stac_jax.model.layers import F32, Block
 
@@ -75,7 +76,7 @@ class Aggregator(nn.Module):
                                  name=f"frame_blocks_{i}")(tokens, pos)
             frame_out = tokens.reshape(b, s, p, c)
             g = tokens.reshape(b, s * p, c)
-            ctx = (context.k[i], context.v[i], context.bias[i])
+            ctx = CacheView(context.k, context.v, context.bias, i)  # blocks are read straight from [L, ...]
             g, (k, v), colsum = Block(c, cfg.num_heads, cfg.mlp_ratio, 1e-5, True, cfg.rope_freq, self.dtype,
                                       self.impl, name=f"global_blocks_{i}")(g, pos_global, ctx, need_colsum,
                                                                                  token_valid)

@@ -11,7 +11,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from stac_jax.attention import AttentionImpl, biased_attention
+from stac_jax.attention import AttentionImpl, biased_attention, context_attention
+from stac_jax.context_attention import CacheView
 
 Dtype = Any
 F32 = jnp.float32
@@ -76,7 +77,8 @@ def plain_attention(q, k, v):
 class Attention(nn.Module):
     """Multi-head self-attention with optional qk-norm, 2D RoPE and an external key/value context.
 
-    Without `context` it attends within x. With `context = (k_ctx [B, C, H, D], v_ctx, bias [B, H, C])` the queries
+    Without `context` it attends within x. With `context = (k_ctx [B, C, H, D], v_ctx, bias [B, H, C])` (or a
+    `CacheView` of layer-stacked arrays and a layer index) the queries
     attend to the context and to x's own keys (bias 0), and the call also returns x's keys (post-norm, post-RoPE)
     and values for caching, and optionally the per-key column sums over [C + N]. `token_valid [B, N]` bool
     (context calls only) masks invalid tokens out as keys (bias -inf) and out of the column sums as queries.
@@ -106,14 +108,18 @@ class Attention(nn.Module):
         if context is None:
             o = plain_attention(q, k, v)
         else:
-            k_ctx, v_ctx, bias_ctx = context
-            keys = jnp.concatenate([k_ctx.astype(k.dtype), k], axis=1)  # [B, C + N, H, D]
-            vals = jnp.concatenate([v_ctx.astype(v.dtype), v], axis=1)
             own = jnp.zeros((b, h, n), F32) if token_valid is None else jnp.broadcast_to(
                 jnp.where(token_valid, 0.0, -jnp.inf).astype(F32)[:, None, :], (b, h, n))  # [B, H, N]
-            bias = jnp.concatenate([bias_ctx.astype(F32), own], axis=-1)
-            o, _, colsum = biased_attention(q, keys, vals, bias, q_mask=token_valid, return_colsum=need_colsum,
-                                            impl=self.impl)
+            view = context if isinstance(context, CacheView) else CacheView(*context)
+            if need_colsum:  # column sums over [C + N] in cache order (STAC's scores): one dense call
+                k_ctx, v_ctx, bias_ctx = view.layer_arrays()
+                keys = jnp.concatenate([k_ctx.astype(k.dtype), k], axis=1)  # [B, C + N, H, D]
+                vals = jnp.concatenate([v_ctx.astype(v.dtype), v], axis=1)
+                bias = jnp.concatenate([bias_ctx.astype(F32), own], axis=-1)
+                o, _, colsum = biased_attention(q, keys, vals, bias, q_mask=token_valid, return_colsum=True,
+                                                impl=self.impl)
+            else:  # cost follows the cache's filled blocks, no concatenation (context_attention.py)
+                o = context_attention(q, (k, v, own), view, impl=self.impl)
         o = nn.Dense(self.dim, dtype=self.dtype, param_dtype=F32, name="proj")(o.reshape(b, n, self.dim))
         return o, (k, v), colsum
 

@@ -1,0 +1,125 @@
+"""Attention of a chunk over its own keys plus a cache, with a cost that follows the cache's filled part.
+
+`context_attention(q, own, ctx)` is what the model's cache layers call when no column sums are needed (the full
+and window caches, the camera trunk):
+
+  q          [B, T, H, D]   the chunk's queries
+  own        (k, v [B, N, H, D], bias [B, H, N])       the chunk's own keys (bias 0, -inf = invalid frame)
+  ctx        CacheView: k, v [B, C, H, D] (or [L, B, C, H, D] with `layer`), bias [B, H, C] (or [L, B, H, C])
+  returns    out [B, T, H, D] in q's dtype
+
+Empty cache slots have bias -inf. Only the key blocks up to the last finite slot are attended (a dynamic trip
+count, computed inside the step from the bias), so a full cache of capacity 300 frames that holds 5 costs what 5
+frames cost, with one compiled step. Slots in the middle that are empty are masked by their bias as usual.
+
+XLA path: an online softmax over `key_block`-sized blocks (float32 running max / sum / accumulator), starting
+from the chunk's own keys, so no [C + N] concatenation of the cache is made and the score matrix of one block
+stays in cache. The blocks are read with dynamic slices straight out of the layer-stacked cache array.
+Pallas path: the kernel is given the filled length and its key loop stops there.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+from jax import lax
+
+from pallas_kernels.reference import matmul_precision
+
+SCORE_BYTES = 32 * 2 ** 20  # budget for one block's float32 score matrix [B, H, T, key_block]
+MAX_KEY_BLOCK = 2048
+MIN_KEY_BLOCK = 128
+
+
+class CacheView(NamedTuple):
+    """A cache as attention reads it: one layer's arrays, or the layer-stacked arrays plus a layer index."""
+
+    k: jnp.ndarray  # [B, C, H, D] or [L, B, C, H, D]
+    v: jnp.ndarray  # like k
+    bias: jnp.ndarray  # [B, H, C] or [L, B, H, C]: 0 plain, log n merged, -inf empty
+    layer: jnp.ndarray | int | None = None  # index into L when the arrays are stacked
+
+    def layer_arrays(self):
+        """This layer's (k [B, C, H, D], v, bias [B, H, C]): a copy of the layer when the arrays are stacked."""
+        if self.layer is None:
+            return self.k, self.v, self.bias
+        return self.k[self.layer], self.v[self.layer], self.bias[self.layer]
+
+
+def filled_length(bias) -> jnp.ndarray:
+    """[] int32: 1 + the last slot with a finite bias in any row of bias [..., C] (0 when all are empty)."""
+    c = bias.shape[-1]
+    last = jnp.max(jnp.where(jnp.isfinite(bias), jnp.arange(c, dtype=jnp.int32), -1))
+    return last + 1
+
+
+def key_block_size(b: int, h: int, t: int, c: int) -> int:
+    """Keys per block: the score matrix [B, H, T, block] within SCORE_BYTES, between the two bounds, <= C."""
+    fit = SCORE_BYTES // (4 * b * h * t)
+    return int(max(1, min(c, MAX_KEY_BLOCK, max(MIN_KEY_BLOCK, fit))))
+
+
+def _stacked_slice(x, layer, start, size: int, axis: int):
+    """x[layer] cut to [start, start + size) along `axis` of x: one dynamic slice, no copy of the whole layer."""
+    starts = [jnp.zeros((), jnp.int32)] * x.ndim
+    starts[0] = jnp.asarray(layer, jnp.int32)
+    starts[axis] = jnp.asarray(start, jnp.int32)
+    sizes = (1,) + tuple(x.shape[1:axis]) + (size,) + tuple(x.shape[axis + 1:])
+    return lax.dynamic_slice(x, starts, sizes)[0]
+
+
+def _view_block(ctx: CacheView, start, size: int):
+    """This layer's keys, values [B, size, H, D] and bias [B, H, size] of slots [start, start + size)."""
+    if ctx.layer is None:
+        return (lax.dynamic_slice_in_dim(ctx.k, start, size, axis=1),
+                lax.dynamic_slice_in_dim(ctx.v, start, size, axis=1),
+                lax.dynamic_slice_in_dim(ctx.bias, start, size, axis=2))
+    return (_stacked_slice(ctx.k, ctx.layer, start, size, 2), _stacked_slice(ctx.v, ctx.layer, start, size, 2),
+            _stacked_slice(ctx.bias, ctx.layer, start, size, 3))
+
+
+class _Softmax(NamedTuple):
+    """Running state of the online softmax, per (B, H, T) query row."""
+
+    m: jnp.ndarray  # [B, H, T] running max of the logits (-inf: none finite yet)
+    l: jnp.ndarray  # [B, H, T] running sum of exp(logit - m)
+    acc: jnp.ndarray  # [B, H, T, D] running sum of exp(logit - m) v, float32
+
+
+def _absorb(state: _Softmax, q, k, v, bias, precision) -> _Softmax:
+    """Fold one key block into the state. q [B, H, T, D] pre-scaled; k, v [B, S, H, D]; bias [B, H, S]."""
+    s = jnp.einsum("bhtd,bshd->bhts", q, k, preferred_element_type=jnp.float32, precision=precision)
+    s = s + bias[:, :, None, :]
+    m_new = jnp.maximum(state.m, jnp.max(s, axis=-1))
+    m_safe = jnp.where(m_new == -jnp.inf, 0.0, m_new)  # rows with no finite logit yet
+    alpha = jnp.exp(state.m - m_safe)  # 0 while the old max is -inf
+    p = jnp.exp(s - m_safe[..., None])
+    pv = jnp.einsum("bhts,bshd->bhtd", p.astype(v.dtype), v, preferred_element_type=jnp.float32,
+                    precision=precision)
+    return _Softmax(m_new, alpha * state.l + jnp.sum(p, axis=-1), alpha[..., None] * state.acc + pv)
+
+
+def xla_context_attention(q, own, ctx: CacheView, *, key_block: int | None = None):
+    """XLA online-softmax attention over the chunk's keys and the filled blocks of the cache (module docstring)."""
+    k_own, v_own, bias_own = own
+    b, t, h, d = q.shape
+    c = ctx.k.shape[-3]
+    bk = key_block_size(b, h, t, c) if key_block is None else int(min(key_block, c))
+    precision = matmul_precision(q.dtype)
+    qs = jnp.transpose(q, (0, 2, 1, 3)) * jnp.asarray(1.0 / d ** 0.5, q.dtype)  # [B, H, T, D]
+    init = _Softmax(jnp.full((b, h, t), -jnp.inf, jnp.float32), jnp.zeros((b, h, t), jnp.float32),
+                    jnp.zeros((b, h, t, d), jnp.float32))
+    state = _absorb(init, qs, k_own, v_own, bias_own.astype(jnp.float32), precision)
+    filled = filled_length(ctx.bias if ctx.layer is None else ctx.bias[ctx.layer])
+    n_blocks = (filled + bk - 1) // bk
+
+    def block(i, state):
+        start = jnp.minimum(i * bk, c - bk)  # the last block is shifted back to stay inside the cache ...
+        k, v, bias = _view_block(ctx, start, bk)
+        fresh = start + jnp.arange(bk) >= i * bk  # ... and masks the slots the previous block already covered
+        bias = jnp.where(fresh[None, None, :], bias.astype(jnp.float32), -jnp.inf)
+        return _absorb(state, qs, k, v, bias, precision)
+
+    state = lax.fori_loop(0, n_blocks, block, state)
+    out = state.acc / jnp.where(state.l == 0.0, 1.0, state.l)[..., None]  # all-masked rows: 0
+    return jnp.transpose(out, (0, 2, 1, 3)).astype(q.dtype)
