@@ -14,7 +14,8 @@ this project; it needs `torch` and `huggingface_hub` importable). The script
      P = 197 tokens per frame), one per step, through upstream `StreamSession(mode="causal")` (full) and
      `StreamSession(mode="window")` (frame 0 + the last 5 frames), and through `stac_jax.Session` with
      `CacheConfig.full(max_frames=N)` and `CacheConfig.window(size=5)`, chunk 1, float32;
-  4. times each frame's call (upstream: `forward_stream` under `torch.no_grad`; stac-jax: `push`, which returns
+  4. feeds the frames to all modes in turn (frame i to every mode, then frame i + 1), so a noisy shared machine
+     loads them alike, and times each frame's call (upstream: `forward_stream` under `torch.no_grad`; stac-jax: `push`, which returns
      host numpy results), and prints the median ms per frame over frames f-2..f+2 around f = 5/50/100/200/290 (steps
      that compiled are left out of the medians and counted), the aggregator KV held at the end, the compilations,
      and the largest difference of the first frames' world points between the two implementations.
@@ -117,39 +118,116 @@ def convert_model(model, cfg: dict, workdir: str):
     return stac_jax.load(out)
 
 
-def run_upstream(up: dict, model, frames, mode: str) -> dict:
+class UpstreamRunner:
+    """upstream StreamSession, one frame per call (forward_stream under torch.no_grad)."""
+
+    def __init__(self, up: dict, model, mode: str):
+        self.session = up["StreamSession"](model, mode=mode)
+        self.r = {"ms": [], "compile": [], "kv_bytes": 0, "compilations": 0, "points": []}
+
+    def step(self, i: int, frame) -> None:
+        import torch
+
+        img = torch.from_numpy(frame.astype(np.float32) / 255.0).permute(2, 0, 1)[None, None]  # [1, 1, 3, H, W]
+        with torch.no_grad():
+            start = time.perf_counter()
+            pred = self.session.forward_stream(img)
+            self.r["ms"].append((time.perf_counter() - start) * 1000.0)
+        self.r["compile"].append(False)
+        if i < CHECK_FRAMES:
+            self.r["points"].append(pred["world_points"][0, -1].numpy())
+
+    def result(self) -> dict:
+        self.r["kv_bytes"] = int(sum(t.numel() * t.element_size()
+                                     for pair in self.session.aggregator_kv_cache_list for t in pair))
+        return self.r
+
+
+class JaxRunner:
+    """stac_jax.Session, chunk 1: `push` returns the frame's host (numpy) results."""
+
+    def __init__(self, model, cache):
+        import stac_jax
+
+        self.session = stac_jax.Session(model, cache, chunk_size=1, dtype="float32")
+        self.r = {"ms": [], "compile": [], "kv_bytes": 0, "compilations": 0, "points": []}
+
+    def step(self, i: int, frame) -> None:
+        before = self.session.traces
+        start = time.perf_counter()
+        (res,) = self.session.push(frame)
+        self.r["ms"].append((time.perf_counter() - start) * 1000.0)
+        self.r["compile"].append(self.session.traces > before)
+        self.r["kv_bytes"] = int(res.stats["kv_bytes"])
+        self.r["kv_bytes_allocated"] = int(res.stats["kv_bytes_allocated"])
+        if i < CHECK_FRAMES:
+            self.r["points"].append(res.world_points)
+
+    def result(self) -> dict:
+        self.r["compilations"] = self.session.traces
+        return self.r
+
+
+def prefill_upstream(runner: UpstreamRunner, f: int, p: int, height: int, width: int, seed: int) -> None:
+    """Make upstream's session look as if it had streamed f frames: random aggregator / camera K, V of f frames
+    ([B, H, N, D] as its attention caches them) and f frames of (zero) predictions, which it re-concatenates."""
     import torch
 
-    session = up["StreamSession"](model, mode=mode)
-    ms, points = [], []
-    with torch.no_grad():
-        for i, f in enumerate(frames):
-            img = torch.from_numpy(f.astype(np.float32) / 255.0).permute(2, 0, 1)[None, None]  # [1, 1, 3, H, W]
-            start = time.perf_counter()
-            pred = session.forward_stream(img)
-            ms.append((time.perf_counter() - start) * 1000.0)
-            if i < CHECK_FRAMES:
-                points.append(pred["world_points"][0, -1].numpy())
-    kv = sum(t.numel() * t.element_size() for pair in session.aggregator_kv_cache_list for t in pair)
-    return {"ms": ms, "compile": [False] * len(ms), "kv_bytes": int(kv), "compilations": 0, "points": points}
+    g = torch.Generator().manual_seed(seed)
+    s = runner.session
+    for pair in s.aggregator_kv_cache_list:
+        b, h, _, d = pair[0].shape
+        pair[0], pair[1] = (torch.randn(b, h, f * p, d, generator=g) for _ in range(2))
+    for it in s.camera_head_kv_cache_list:
+        for pair in it:
+            b, h, _, d = pair[0].shape
+            pair[0], pair[1] = (torch.randn(b, h, f, d, generator=g) for _ in range(2))
+    for key, x in list(s.predictions.items()):
+        s.predictions[key] = torch.zeros((x.shape[0], f) + tuple(x.shape[2:]), dtype=x.dtype)
 
 
-def run_jax(model, frames, cache) -> dict:
+def prefill_jax(runner: JaxRunner, f: int, p: int, seed: int) -> None:
+    """Make a stac-jax full-cache session look as if it had streamed f frames (random K, V of f*P slots)."""
+    import jax
+    import jax.numpy as jnp
+
+    s = runner.session
+    cache = s.cache
+    agg, cam = cache.agg, cache.cam
+    kk, kv = jax.random.split(jax.random.PRNGKey(seed))
+    filled = jnp.arange(agg.k.shape[2]) < f * p
+    agg = agg._replace(k=jax.random.normal(kk, agg.k.shape, agg.k.dtype), v=jax.random.normal(kv, agg.v.shape, agg.v.dtype),
+                       bias=jnp.where(filled, 0.0, -jnp.inf).astype(agg.bias.dtype) + jnp.zeros_like(agg.bias))
+    cam = cam._replace(bias=jnp.where(jnp.arange(cam.bias.shape[-1]) < f, 0.0, -jnp.inf).astype(cam.bias.dtype)
+                       + jnp.zeros_like(cam.bias))
+    s._cache = cache._replace(agg=agg, cam=cam, frames_seen=jnp.full_like(cache.frames_seen, f))
+    s._next_index = f
+
+
+def probe(up, torch_model, model, frames, points, p: int, args, steps: int = 5) -> dict:
+    """Per-frame time at frame f without streaming f frames: caches pre-filled to f frames, then `steps` frames.
+
+    Only the full caches (the window ones have the same shapes at every frame from 6 on)."""
     import stac_jax
 
-    session = stac_jax.Session(model, cache, chunk_size=1, dtype="float32")
-    ms, compiled, points, kv = [], [], [], 0
-    for i, f in enumerate(frames):
-        before = session.traces
-        start = time.perf_counter()
-        (res,) = session.push(f)
-        ms.append((time.perf_counter() - start) * 1000.0)
-        compiled.append(session.traces > before)
-        kv = res.stats["kv_bytes"]
-        if i < CHECK_FRAMES:
-            points.append(res.world_points)
-    return {"ms": ms, "compile": compiled, "kv_bytes": int(kv), "compilations": session.traces,
-            "kv_bytes_allocated": int(res.stats["kv_bytes_allocated"]), "points": points}
+    out = {"upstream_full": {}, "jax_full": {}}
+    for f in points:
+        runners = {"upstream_full": UpstreamRunner(up, torch_model, "causal"),
+                   "jax_full": JaxRunner(model, stac_jax.CacheConfig.full(max_frames=f + steps + 1))}
+        for r in runners.values():
+            r.step(0, frames[0])  # builds the cache (and compiles the stac-jax step)
+        prefill_upstream(runners["upstream_full"], f, p, args.height, args.width, args.seed)
+        prefill_jax(runners["jax_full"], f, p, args.seed)
+        for i in range(steps):
+            for r in runners.values():
+                r.step(f + i, frames[(f + i) % len(frames)])
+        for mode, r in runners.items():
+            res = r.result()
+            timed = [m for m, c in zip(res["ms"][1:], res["compile"][1:]) if not c]
+            out[mode][str(f)] = statistics.median(timed) if timed else None
+            out[mode][f"{f}_compilations"] = res["compilations"]
+        print(f"probe frame {f}: " + ", ".join(f"{m} {out[m][str(f)]:.0f} ms" for m in out), flush=True)
+    return out
 
 
 def median_around(ms, compiled, f: int) -> float | None:
@@ -201,6 +279,12 @@ def main(argv=None) -> int:
     ap.add_argument("--width", type=int, default=224)
     ap.add_argument("--modes", default=",".join(MODES), help=f"comma-separated subset of {','.join(MODES)}")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--probe", default="",
+                    help="comma-separated frame indices (e.g. 200,290) at which to also time the full caches with "
+                         "caches pre-filled to that many frames (random K, V), for when streaming that far is too slow")
+    ap.add_argument("--threads", type=int, default=0,
+                    help="CPU threads for both (torch.set_num_threads; XLA's Eigen pool); 0 = each one's default. "
+                         "1 is far less sensitive to a loaded machine (torch's OpenMP pool suffers most)")
     args = ap.parse_args(argv)
     modes = [m for m in args.modes.split(",") if m]
     bad = sorted(set(modes) - set(MODES))
@@ -209,36 +293,56 @@ def main(argv=None) -> int:
     if args.frames < 1:
         ap.error("--frames must be >= 1")
 
+    if args.threads < 0:
+        ap.error("--threads must be >= 0")
+    if args.threads == 1:  # before jax is imported: XLA reads its flags once
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
+                                   " --xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1").strip()
     up = import_upstream(args.upstream)
     import jax
     import torch
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
 
     import stac_jax
     from stream_latency import make_frames
 
     frames = make_frames(args.frames, args.height, args.width)
     torch_model = build_upstream_model(up, CONFIG, args.seed)
-    results = {}
     with tempfile.TemporaryDirectory() as work:
         model = convert_model(torch_model, CONFIG, work)
+        runners = {}
         for mode in modes:
-            print(f"streaming {args.frames} frames: {mode}", flush=True)
-            if mode == "upstream_full":
-                results[mode] = run_upstream(up, torch_model, frames, "causal")
-            elif mode == "upstream_window":
-                results[mode] = run_upstream(up, torch_model, frames, "window")
-            elif mode == "jax_full":
-                results[mode] = run_jax(model, frames, stac_jax.CacheConfig.full(max_frames=args.frames))
+            if mode.startswith("upstream"):
+                runners[mode] = UpstreamRunner(up, torch_model, "causal" if mode == "upstream_full" else "window")
             else:
-                results[mode] = run_jax(model, frames, stac_jax.CacheConfig.window(size=WINDOW))
+                cache = (stac_jax.CacheConfig.full(max_frames=args.frames) if mode == "jax_full"
+                         else stac_jax.CacheConfig.window(size=WINDOW))
+                runners[mode] = JaxRunner(model, cache)
+        # frame by frame, the modes in turn: on a shared, noisy machine every mode sees the same load
+        for i, frame in enumerate(frames):
+            for runner in runners.values():
+                runner.step(i, frame)
+            if i % 25 == 0 or i == len(frames) - 1:
+                print(f"frame {i}: " + ", ".join(f"{m} {r.r['ms'][-1]:.0f} ms" for m, r in runners.items()),
+                      flush=True)
+        results = {m: r.result() for m, r in runners.items()}
+        p = stac_jax.ModelConfig.from_dict(CONFIG).tokens_per_frame(args.height, args.width)
+        probes = probe(up, torch_model, model, frames, [int(x) for x in args.probe.split(",") if x], p, args) \
+            if args.probe else {}
     diffs = {}
     for a, b in (("jax_full", "upstream_full"), ("jax_window", "upstream_window")):
         if a in results and b in results:
             diffs[a] = float(max(np.abs(x - y).max() for x, y in zip(results[a]["points"], results[b]["points"])))
     lines = table(results, args.frames)
-    print(f"\nP = {CONFIG['patch_size'] and stac_jax.ModelConfig.from_dict(CONFIG).tokens_per_frame(args.height, args.width)}"
-          f" tokens/frame, {args.frames} frames, median ms per frame around each frame index:")
+    print(f"\nP = {p} tokens/frame, {args.frames} frames, median ms per frame around each frame index:")
     print("\n".join(lines))
+    if probes:
+        print("probes (caches pre-filled to frame f, median of 5 frames after it), ms per frame:")
+        for f in args.probe.split(","):
+            u, j = probes["upstream_full"][f], probes["jax_full"][f]
+            print(f"  frame {f}: upstream_full {u:.0f}, jax_full {j:.0f}, ratio {j / u:.2f}x")
     for a, d in diffs.items():
         print(f"max |world_points difference| over the first {CHECK_FRAMES} frames, {a} vs upstream: {d:.2e}")
     OUT.mkdir(parents=True, exist_ok=True)
@@ -248,7 +352,8 @@ def main(argv=None) -> int:
     meta = {"frames": args.frames, "height": args.height, "width": args.width, "config": CONFIG, "seed": args.seed,
             "machine": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
             "jax": jax.__version__, "torch": torch.__version__, "torch_threads": torch.get_num_threads(),
-            "world_points_max_diff": diffs, "table": lines}
+            "threads_arg": args.threads, "load_average": os.getloadavg(),
+            "world_points_max_diff": diffs, "table": lines, "probes": probes}
     with open(f"{stem}.json", "w") as f:
         json.dump({"meta": meta, "results": results}, f, indent=1)
     plot(results, pathlib.Path(f"{stem}.png"))

@@ -26,7 +26,7 @@ from jax import lax
 
 from pallas_kernels.reference import matmul_precision
 
-SCORE_BYTES = 32 * 2 ** 20  # budget for one block's float32 score matrix [B, H, T, key_block]
+SCORE_BYTES = 2 * 2 ** 20  # one block's float32 score matrix [B, H, T, key_block] should stay in L2 (CPU)
 MAX_KEY_BLOCK = 2048
 MIN_KEY_BLOCK = 128
 
@@ -54,9 +54,11 @@ def filled_length(bias) -> jnp.ndarray:
 
 
 def key_block_size(b: int, h: int, t: int, c: int) -> int:
-    """Keys per block: the score matrix [B, H, T, block] within SCORE_BYTES, between the two bounds, <= C."""
-    fit = SCORE_BYTES // (4 * b * h * t)
-    return int(max(1, min(c, MAX_KEY_BLOCK, max(MIN_KEY_BLOCK, fit))))
+    """Keys per block: the largest power of two whose score matrix [B, H, T, block] fits SCORE_BYTES, kept in
+    [MIN_KEY_BLOCK, MAX_KEY_BLOCK] and <= C. (Measured on the 2-core CPU, issue-13 sizes: 512 beats 2048.)"""
+    fit = max(1, SCORE_BYTES // (4 * b * h * t))
+    pow2 = 1 << (fit.bit_length() - 1)
+    return int(max(1, min(c, MAX_KEY_BLOCK, max(MIN_KEY_BLOCK, pow2))))
 
 
 def _stacked_slice(x, layer, start, size: int, axis: int):
