@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from stac_jax.config import ModelConfig, ModelKind, as_enum
+from stac_jax.model.stacking import stack_layers, unstack_layers
 
 FORMAT = "stac-jax-checkpoint"
 VERSION = 1
@@ -36,8 +37,9 @@ class Model:
     source: str = ""
 
 
-def param_shapes(cfg: ModelConfig):
-    """The model's param tree as ShapeDtypeStructs, without allocating weights (jax.eval_shape)."""
+def param_shapes(cfg: ModelConfig, stacked: bool = False):
+    """The param tree as ShapeDtypeStructs, without allocating weights (jax.eval_shape): the stored per-layer
+    layout the converter writes (default), or the model's layer-stacked layout (model/stacking.py)."""
     from stac_jax.cache.frames import init_camera_slots, init_kv_slots
     from stac_jax.model.aggregator import GlobalContext
     from stac_jax.model.camera_head import CameraContext
@@ -54,7 +56,8 @@ def param_shapes(cfg: ModelConfig):
         return CausalVGGT(cfg).init(jax.random.PRNGKey(0), jnp.zeros((1, 1, hh, ww, 3)), jnp.ones((1, 1), bool),
                                     GlobalContext(*agg), CameraContext(*cam))["params"]
 
-    return jax.eval_shape(init)
+    shapes = jax.eval_shape(init)
+    return shapes if stacked else unstack_layers(shapes)
 
 
 def _describe_mismatch(got, want, limit: int = 5) -> str:
@@ -70,9 +73,11 @@ def _describe_mismatch(got, want, limit: int = 5) -> str:
 
 
 def save(path, params, cfg: ModelConfig, kind: ModelKind, *, extra: dict | None = None, overwrite: bool = False):
-    """Write a checkpoint directory. Refuses to touch an existing path unless overwrite=True."""
+    """Write a checkpoint directory (per-layer layout; model-layout params are unstacked first). Refuses to
+    touch an existing path unless overwrite=True."""
     import orbax.checkpoint as ocp
 
+    params = unstack_layers(params)
     path = os.path.abspath(os.fspath(path))
     if os.path.exists(path):
         if not overwrite:
@@ -111,7 +116,8 @@ def read_meta(path) -> dict:
 
 
 def load(path) -> Model:
-    """Load a converted checkpoint directory into a `Model` (params on the default device)."""
+    """Load a converted checkpoint directory into a `Model` (params on the default device, in the model's
+    layer-stacked layout; the directory holds the converter's per-layer layout)."""
     import orbax.checkpoint as ocp
 
     meta = read_meta(path)
@@ -137,4 +143,5 @@ def load(path) -> Model:
     for leaf in jax.tree.leaves(params):
         if not np.isfinite(np.asarray(leaf)).all():  # numpy: a jnp check compiles once per leaf shape (~8 s)
             raise CheckpointError(f"{path}: params contain NaN or inf")
+    params = jax.tree.map(jnp.asarray, stack_layers(params))
     return Model(params, cfg, kind, os.fspath(path))

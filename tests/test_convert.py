@@ -338,8 +338,17 @@ def test_cli_existing_out_is_refused_unless_force(tmp_path, capsys):
 
 
 def _layout_checks(params, raw):
-    """Hand-written torch → Flax layouts (architecture.md §5.2 'Layout conversions')."""
-    p = params
+    """Hand-written torch → Flax layouts (architecture.md §5.2 'Layout conversions'), in the stored per-layer
+    layout; a loaded model holds the blocks stacked along L (model/stacking.py), checked here too."""
+    from stac_jax.model.stacking import is_stacked, unstack_layers
+
+    if is_stacked(params):
+        stacked = params["aggregator"]["layers"]
+        np.testing.assert_array_equal(stacked["frame_blocks"]["attn"]["qkv"]["kernel"][2],
+                                      raw["aggregator.frame_blocks.2.attn.qkv.weight"].T)
+        np.testing.assert_array_equal(params["aggregator"]["patch_embed"]["blocks"]["mlp"]["fc1"]["bias"][1],
+                                      raw["aggregator.patch_embed.blocks.1.mlp.fc1.bias"])
+    p = unstack_layers(params)
     qkv = raw["aggregator.frame_blocks.0.attn.qkv.weight"]  # Linear (out, in)
     np.testing.assert_array_equal(p["aggregator"]["frame_blocks_0"]["attn"]["qkv"]["kernel"], qkv.T)
     fc2 = raw["camera_head.trunk.1.mlp.fc2.weight"]

@@ -34,9 +34,10 @@ def test_pallas_interpret_kernel_is_a_drop_in_for_xla_in_stac(s3r_model, s3r_ref
             out += session.push(f)
         runs[impl] = (out, jax.tree.map(np.asarray, session.cache))
     (xla, xla_cache), (pal, pal_cache) = runs["xla"], runs["pallas_interpret"]
-    # every global layer (with column sums) and every camera-trunk layer/iteration went through the kernel
+    # the global layer (with column sums; one scanned body serves every layer, traced once or twice by
+    # flax's nn.scan) and every camera-trunk layer/iteration went through the kernel
     cfg = s3r_model.config
-    assert calls.count(True) == cfg.depth
+    assert 1 <= calls.count(True) <= 2
     assert calls.count(False) == cfg.cam_trunk_depth * cfg.cam_iterations
     assert xla[-1].stats["evicted_tokens"] > 0 and xla[-1].stats["retrieved_tokens"] > 0
     for a, b in zip(xla, pal):

@@ -10,6 +10,8 @@ from typing import NamedTuple
 
 import flax.linen as nn
 import jax.numpy as jnp
+import numpy as np
+from jax import lax
 
 from stac_jax.attention import AttentionImpl
 from stac_jax.config import ModelConfig
@@ -27,7 +29,7 @@ class GlobalContext(NamedTuple):
 
 
 class AggregatorOut(NamedTuple):
-    layers: list  # per aggregator layer: [B, S, P, 2C] (frame ‖ global block output)
+    layers: list  # per aggregator layer: [B, S, P, 2C] (frame ‖ global block output), None if not kept
     k: jnp.ndarray  # [L, B, S*P, H, D] the chunk's keys, to be cached
     v: jnp.ndarray  # [L, B, S*P, H, D]
     colsum: jnp.ndarray | None  # [L, B, H, C + S*P] softmax column sums (when asked)
@@ -40,6 +42,40 @@ def patch_positions(h: int, w: int, num_special: int):
     return jnp.concatenate([jnp.zeros((num_special, 2), jnp.int32), grid.astype(jnp.int32)], axis=0)
 
 
+class AggregatorLayer(nn.Module):
+    """One aggregator layer (frame block, then global block over the chunk and the cache), as a scan step.
+
+    carry: (tokens [B*S, P, C] f32, layer index [] int32, kept [K+1, B, S, P, 2C]: the outputs of the layers
+    `keep` asks for; slot K collects the others); per-layer outputs: k, v [B, S*P, H, D], colsum or None."""
+
+    cfg: ModelConfig
+    dtype: jnp.dtype
+    impl: AttentionImpl
+    shape: tuple  # (B, S)
+    keep: tuple  # layer indices whose outputs are kept
+    need_colsum: bool = False
+
+    @nn.compact
+    def __call__(self, carry, pos, pos_global, context: GlobalContext, token_valid):
+        cfg = self.cfg
+        b, s = self.shape
+        c = cfg.embed_dim
+        tokens, i, kept = carry
+        p = tokens.shape[1]
+        tokens, _, _ = Block(c, cfg.num_heads, cfg.mlp_ratio, 1e-5, True, cfg.rope_freq, self.dtype,
+                             name="frame_blocks")(tokens, pos)
+        frame_out = tokens.reshape(b, s, p, c)
+        ctx = CacheView(context.k, context.v, context.bias, i)  # blocks are read straight from [L, ...]
+        g, (k, v), colsum = Block(c, cfg.num_heads, cfg.mlp_ratio, 1e-5, True, cfg.rope_freq, self.dtype, self.impl,
+                                  name="global_blocks")(tokens.reshape(b, s * p, c), pos_global, ctx,
+                                                        self.need_colsum, token_valid)
+        slot_of = np.full(cfg.depth, len(self.keep), np.int32)
+        slot_of[list(self.keep)] = np.arange(len(self.keep), dtype=np.int32)
+        out = jnp.concatenate([frame_out, g.reshape(b, s, p, c)], axis=-1)  # [B, S, P, 2C]
+        kept = lax.dynamic_update_index_in_dim(kept, out.astype(kept.dtype), jnp.asarray(slot_of)[i], 0)
+        return (g.reshape(b * s, p, c), i + 1, kept), (k, v, colsum)
+
+
 class Aggregator(nn.Module):
     cfg: ModelConfig
     dtype: jnp.dtype = F32
@@ -47,14 +83,19 @@ class Aggregator(nn.Module):
 
     @nn.compact
     def __call__(self, images, is_first, context: GlobalContext, need_colsum: bool = False,
-                 frame_valid=None) -> AggregatorOut:
+                 frame_valid=None, keep_layers: tuple | None = None) -> AggregatorOut:
         """images [B, S, H, W, 3] in [0, 1]; is_first [B, S] bool: frame uses the first-frame token slot;
-        frame_valid [B, S] bool or None: invalid frames are masked out as global keys and colsum queries."""
+        frame_valid [B, S] bool or None: invalid frames are masked out as global keys and colsum queries;
+        keep_layers: the layer indices whose outputs `layers` holds (None: all); the others are None there.
+
+        The layers run as one `nn.scan` over params stacked along L (model/stacking.py), so the compiled step
+        holds one layer whatever the depth."""
         cfg = self.cfg
         b, s, hh, ww, _ = images.shape
         h, w = hh // cfg.patch_size, ww // cfg.patch_size
         c = cfg.embed_dim
         r = cfg.num_register_tokens
+        keep = tuple(range(cfg.depth)) if keep_layers is None else tuple(sorted(set(keep_layers)))
         camera_token = self.param("camera_token", nn.initializers.normal(1e-6), (1, 2, 1, c), F32)
         register_token = self.param("register_token", nn.initializers.normal(1e-6), (1, 2, r, c), F32)
 
@@ -70,20 +111,12 @@ class Aggregator(nn.Module):
         pos_global = jnp.tile(pos, (s, 1))  # [S*P, 2]: no temporal position
         token_valid = None if frame_valid is None else jnp.repeat(frame_valid.astype(bool), p, axis=1)  # [B, S*P]
 
-        layers, ks, vs, colsums = [], [], [], []
-        for i in range(cfg.depth):
-            tokens, _, _ = Block(c, cfg.num_heads, cfg.mlp_ratio, 1e-5, True, cfg.rope_freq, self.dtype,
-                                 name=f"frame_blocks_{i}")(tokens, pos)
-            frame_out = tokens.reshape(b, s, p, c)
-            g = tokens.reshape(b, s * p, c)
-            ctx = CacheView(context.k, context.v, context.bias, i)  # blocks are read straight from [L, ...]
-            g, (k, v), colsum = Block(c, cfg.num_heads, cfg.mlp_ratio, 1e-5, True, cfg.rope_freq, self.dtype,
-                                      self.impl, name=f"global_blocks_{i}")(g, pos_global, ctx, need_colsum,
-                                                                                 token_valid)
-            ks.append(k)
-            vs.append(v)
-            colsums.append(colsum)
-            tokens = g.reshape(b * s, p, c)
-            layers.append(jnp.concatenate([frame_out, g.reshape(b, s, p, c)], axis=-1))
-        colsum = jnp.stack(colsums) if need_colsum else None
-        return AggregatorOut(layers, jnp.stack(ks), jnp.stack(vs), colsum)
+        scan = nn.scan(AggregatorLayer, variable_axes={"params": 0}, split_rngs={"params": True},
+                       in_axes=(nn.broadcast,) * 4, length=cfg.depth)
+        kept = jnp.zeros((len(keep) + 1, b, s, p, 2 * c), F32)
+        (_, _, kept), (k, v, colsum) = scan(cfg, self.dtype, self.impl, (b, s), keep, need_colsum, name="layers")(
+            (tokens, jnp.zeros((), jnp.int32), kept), pos, pos_global, context, token_valid)
+        layers = [None] * cfg.depth
+        for j, layer in enumerate(keep):
+            layers[layer] = kept[j]
+        return AggregatorOut(layers, k, v, colsum if need_colsum else None)

@@ -66,9 +66,11 @@ class DinoEncoder(nn.Module):
         tokens = tokens + interpolate_pos_embed(pos_embed, h, w)
         tokens = jnp.concatenate(
             [tokens[:, :1], jnp.broadcast_to(registers, (n, self.num_registers, self.dim)), tokens[:, 1:]], axis=1)
-        for i in range(self.depth):
-            tokens, _, _ = Block(self.dim, self.num_heads, self.mlp_ratio, norm_eps=1e-6, dtype=self.dtype,
-                                 name=f"blocks_{i}")(tokens)
+        # one block, scanned over its params stacked along the depth (model/stacking.py)
+        blocks = nn.scan(lambda block, x, _: (block(x)[0], None), variable_axes={"params": 0},
+                         split_rngs={"params": True}, length=self.depth)
+        tokens, _ = blocks(Block(self.dim, self.num_heads, self.mlp_ratio, norm_eps=1e-6, dtype=self.dtype,
+                                 name="blocks"), tokens, None)
         tokens = layer_norm(1e-6, "norm")(tokens)
         return tokens[:, 1 + self.num_registers:]
 

@@ -59,8 +59,9 @@ class CausalVGGT(nn.Module):
         b, s, hh, ww, _ = images.shape
         if frame_valid is not None and tuple(frame_valid.shape) != (b, s):
             raise ValueError(f"frame_valid must have shape [B, S] = {(b, s)}, got {tuple(frame_valid.shape)}")
-        agg = self.aggregator(images, is_first, agg_ctx, need_colsum, frame_valid)
-        layers = [x.astype(F32) for x in agg.layers]  # the heads run in float32, as upstream
+        keep = None if return_layers else tuple(self.cfg.dpt_layers) + (self.cfg.depth - 1,)
+        agg = self.aggregator(images, is_first, agg_ctx, need_colsum, frame_valid, keep)
+        layers = [None if x is None else x.astype(F32) for x in agg.layers]  # heads run in float32, as upstream
         cam = self.camera_head(layers[-1][:, :, 0], cam_ctx, frame_valid)
         pts, pts_conf = self.point_head(layers, hh, ww)
         dep, dep_conf = self.depth_head(layers, hh, ww)
