@@ -22,22 +22,30 @@ def _torch_linspace_f32(start: float, end: float, n: int) -> np.ndarray:
 
 
 @functools.lru_cache(maxsize=64)
-def uv_pos_embed(h: int, w: int, channels: int, aspect: float) -> np.ndarray:
-    """[h, w, channels] sinusoidal embedding of the normalised uv grid (float64 maths, float32 result)."""
+def _uv_tables(h: int, w: int, channels: int, aspect: float) -> tuple[np.ndarray, np.ndarray]:
+    """The two separable halves of the [h, w, channels] sinusoidal embedding of the normalised uv grid (upstream's
+    `position_grid_to_embed`; float64 maths, float32 result): ([w, channels/2] of u, [h, channels/2] of v)."""
     diag = (aspect ** 2 + 1) ** 0.5
     sx, sy = aspect / diag, 1.0 / diag
     xs = _torch_linspace_f32(-sx * (w - 1) / w, sx * (w - 1) / w, w)
     ys = _torch_linspace_f32(-sy * (h - 1) / h, sy * (h - 1) / h, h)
-    uu, vv = np.meshgrid(xs, ys, indexing="xy")  # [h, w]
 
     def sincos(dim, p):
-        omega = np.arange(dim // 2, dtype=np.float64) / (dim / 2.0)
-        omega = 1.0 / 100.0 ** omega
-        out = p.reshape(-1).astype(np.float64)[:, None] * omega[None]
-        return np.concatenate([np.sin(out), np.cos(out)], axis=1)
+        omega = 1.0 / 100.0 ** (np.arange(dim // 2, dtype=np.float64) / (dim / 2.0))
+        out = p.astype(np.float64)[:, None] * omega[None]
+        return np.concatenate([np.sin(out), np.cos(out)], axis=1).astype(np.float32)
 
-    emb = np.concatenate([sincos(channels // 2, uu), sincos(channels // 2, vv)], axis=-1)
-    return emb.reshape(h, w, channels).astype(np.float32)
+    return sincos(channels // 2, xs), sincos(channels // 2, ys)
+
+
+def uv_embed(h: int, w: int, channels: int, aspect: float):
+    """[h, w, channels] uv embedding, built inside the graph from its two small separable tables, so a 518×392
+    frame does not put a [H, W, C] constant (~100 MB) into the compiled program (it made the released step's
+    lowered program 229 MB)."""
+    u, v = (jnp.asarray(t) for t in _uv_tables(h, w, channels, aspect))
+    half = channels // 2
+    return jnp.concatenate([jnp.broadcast_to(u[None], (h, w, half)), jnp.broadcast_to(v[:, None], (h, w, half))],
+                           axis=-1)  # [h, w, channels]
 
 
 def _align_corners_matrix(n_in: int, n_out: int) -> np.ndarray:
@@ -147,7 +155,7 @@ class DPTHead(nn.Module):
             x = agg_layers[li][:, :, self.patch_start_idx:].astype(F32)  # [B, S, h*w, 2C]
             x = norm(x.reshape(-1, h, w, x.shape[-1]))
             x = conv(self.out_channels[j], 1, f"projects_{j}", pad=0)(x)
-            x = x + 0.1 * jnp.asarray(uv_pos_embed(h, w, self.out_channels[j], width / height))
+            x = x + 0.1 * uv_embed(h, w, self.out_channels[j], width / height)
             if j == 0:
                 x = ConvTranspose(self.out_channels[0], 4, name="resize_layers_0")(x)
             elif j == 1:
@@ -157,7 +165,7 @@ class DPTHead(nn.Module):
             feats.append(x)
         out = Scratch(self.features, name="scratch")(feats)
         out = resize_align_corners(out, (h * self.patch, w * self.patch))
-        out = out + 0.1 * jnp.asarray(uv_pos_embed(out.shape[1], out.shape[2], out.shape[3], width / height))
+        out = out + 0.1 * uv_embed(out.shape[1], out.shape[2], out.shape[3], width / height)
         out = conv(32, 3, "output_conv2_0")(out)
         out = conv(self.output_dim, 1, "output_conv2_2", pad=0)(nn.relu(out))
         pred, conf = out[..., :-1], out[..., -1]
