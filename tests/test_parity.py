@@ -108,3 +108,18 @@ def test_public_stream_api_matches_fixture(s3r_model, s3r_ref):
         assert r.extrinsic.shape == (3, 4) and r.intrinsic.shape == (3, 3)
         assert np.abs(r.world_points - s3r_ref["stream_causal_world_points"][r.index]).max() <= TOL
         assert np.abs(r.pose_enc - s3r_ref["stream_causal_pose_enc"][r.index]).max() <= TOL
+
+
+def test_a_mostly_empty_full_cache_changes_nothing(s3r_model, s3r_ref, s3r_full):
+    """Capacity 300 frames holding 1..8 (issue 13: only the filled key blocks are attended): one compilation,
+    the same predictions as the capacity-8 cache (float32, 1e-5) and so the upstream causal forward."""
+    from stac_jax.session import clear_step_cache
+
+    clear_step_cache()
+    session = stac_jax.Session(s3r_model, cache=stac_jax.CacheConfig.full(300), chunk_size=1)
+    outs = [r for f in frames_of(s3r_ref) for r in session.push(f)]
+    assert session.traces == 1
+    for f in FIELDS:
+        got = np.stack([getattr(r, f) for r in outs])
+        want = stacked(s3r_full, f)
+        assert np.abs(got - want).max() <= 1e-5, f
