@@ -88,10 +88,10 @@ class _Softmax(NamedTuple):
     acc: jnp.ndarray  # [B, H, T, D] running sum of exp(logit - m) v, float32
 
 
-def _absorb(state: _Softmax, q, k, v, bias, precision) -> _Softmax:
-    """Fold one key block into the state. q [B, H, T, D] pre-scaled; k, v [B, S, H, D]; bias [B, H, S]."""
+def _absorb(state: _Softmax, q, k, v, bias, scale: float, precision) -> _Softmax:
+    """Fold one key block into the state. q [B, H, T, D]; k, v [B, S, H, D]; bias [B, H, S] float32."""
     s = jnp.einsum("bhtd,bshd->bhts", q, k, preferred_element_type=jnp.float32, precision=precision)
-    s = s + bias[:, :, None, :]
+    s = s * scale + bias[:, :, None, :]  # scaled in float32, as the reference does
     m_new = jnp.maximum(state.m, jnp.max(s, axis=-1))
     m_safe = jnp.where(m_new == -jnp.inf, 0.0, m_new)  # rows with no finite logit yet
     alpha = jnp.exp(state.m - m_safe)  # 0 while the old max is -inf
@@ -108,10 +108,11 @@ def xla_context_attention(q, own, ctx: CacheView, *, key_block: int | None = Non
     c = ctx.k.shape[-3]
     bk = key_block_size(b, h, t, c) if key_block is None else int(min(key_block, c))
     precision = matmul_precision(q.dtype)
-    qs = jnp.transpose(q, (0, 2, 1, 3)) * jnp.asarray(1.0 / d ** 0.5, q.dtype)  # [B, H, T, D]
+    qh = jnp.transpose(q, (0, 2, 1, 3))  # [B, H, T, D]
+    scale = 1.0 / d ** 0.5
     init = _Softmax(jnp.full((b, h, t), -jnp.inf, jnp.float32), jnp.zeros((b, h, t), jnp.float32),
                     jnp.zeros((b, h, t, d), jnp.float32))
-    state = _absorb(init, qs, k_own, v_own, bias_own.astype(jnp.float32), precision)
+    state = _absorb(init, qh, k_own, v_own, bias_own.astype(jnp.float32), scale, precision)
     filled = filled_length(ctx.bias if ctx.layer is None else ctx.bias[ctx.layer])
     n_blocks = (filled + bk - 1) // bk
 
@@ -120,7 +121,7 @@ def xla_context_attention(q, own, ctx: CacheView, *, key_block: int | None = Non
         k, v, bias = _view_block(ctx, start, bk)
         fresh = start + jnp.arange(bk) >= i * bk  # ... and masks the slots the previous block already covered
         bias = jnp.where(fresh[None, None, :], bias.astype(jnp.float32), -jnp.inf)
-        return _absorb(state, qs, k, v, bias, precision)
+        return _absorb(state, qh, k, v, bias, scale, precision)
 
     state = lax.fori_loop(0, n_blocks, block, state)
     out = state.acc / jnp.where(state.l == 0.0, 1.0, state.l)[..., None]  # all-masked rows: 0

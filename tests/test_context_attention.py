@@ -102,3 +102,14 @@ def test_filled_length_and_block_size():
     assert key_block_size(1, 1, 8, 59100) == 2048  # few queries: the largest block
     assert key_block_size(1, 16, 4 * 1041, 13 * 1041) == 128  # released chunk of 4: the score budget binds
     assert key_block_size(1, 1, 1, 50) == 50  # never more than the cache
+
+
+def test_bfloat16_matches_the_reference_in_bfloat16():
+    q, own, ctx = make(30)
+    bf = lambda x: x.astype(jnp.bfloat16)  # noqa: E731
+    q, own = bf(q), (bf(own[0]), bf(own[1]), own[2])
+    ctx = CacheView(bf(ctx.k), bf(ctx.v), ctx.bias, 1)
+    got = xla_context_attention(q, own, ctx, key_block=8).astype(jnp.float32)
+    want = reference(q, own, ctx, 1).astype(jnp.float32)
+    # bf16 inputs and p @ v in bf16 on both sides; float32 softmax statistics: bf16 rounding of the output only
+    assert float(jnp.abs(got - want).max()) <= 2e-2
