@@ -369,29 +369,76 @@ def test_stats():
     n_g, n_e = vx.store_occupancy(store)
     assert (int(n_g), int(n_e)) == (int(gv.sum()), int(ev.sum()))
     assert int(vx.active_voxels(store)) == 5
-    want = (V * 4 * 2 + V * 3 * 4 + 4 + 4                     # table + counters
+    want = (V * 4 * 4 + V * 3 * 4 + 5 * 4                     # table (codes, slot_of, slot_code, last_used) + counters
             + 2 * L * H * V * (G + E) * D * 2                  # k, v in float16
             + 3 * L * H * V * G * 4 + L * H * V * E * 4        # z, n, score, e_score
             + L * H * V * (G + E))                             # valid flags
     assert vx.voxel_store_bytes(store) == want
 
 
-def test_vmap_over_streams_equals_per_stream_calls():
-    """The lead vmaps over the batch: batched results equal one call per stream."""
+def test_batched_store_equals_per_stream_calls():
+    """A store with a leading B axis (the batch folded into the rows, no vmap) equals one call per stream."""
     L, H, V, G, E, D, N = 2, 3, 16, 3, 4, 8, 48
     rng = np.random.default_rng(31)
     store = vx.init_voxel_store(L, H, V, G, E, D, jnp.float32)
-    batch = jax.tree.map(lambda x: jnp.stack([x, x]), store)
+    batch = vx.init_voxel_store(L, H, V, G, E, D, jnp.float32, batch=2)
     code = jnp.asarray(rng.integers(0, 30, (2, 20)).astype(np.int32))
     has = jnp.asarray(rng.random((2, 20)) < 0.8)
-    batch, slots = jax.vmap(vx.assign_slots)(batch, code, has)
+    batch, slots = vx.assign_slots(batch, code, has)
     toks = [_tokens(rng, L, H, N, D, 4, 0.3, -1, 14) for _ in range(2)]
     slot, k, v, score = (jnp.asarray(np.stack(x)) for x in zip(*toks))
-    batch = jax.vmap(lambda s, a, b, c, d: vx.merge_tokens(s, a, b, c, d, lam=0.6))(
-        batch, slot, k, v, score)
+    batch = vx.merge_tokens(batch, slot, k, v, score, lam=0.6)
+    n_g, n_e = vx.store_occupancy(batch)
+    np.testing.assert_array_equal(batch.n_g, n_g)  # running counters equal the recount
+    np.testing.assert_array_equal(batch.n_e, n_e)
     for b in range(2):
         one, one_slot = vx.assign_slots(store, code[b], has[b])
         np.testing.assert_array_equal(slots[b], one_slot)
         one = vx.merge_tokens(one, slot[b], k[b], v[b], score[b], lam=0.6)
         for name, x, y in zip(vx.VoxelStore._fields, one, batch):
             np.testing.assert_allclose(x, y[b], rtol=1e-5, atol=1e-6, err_msg=name)
+
+
+def test_full_table_evicts_least_recently_used_voxels():
+    """EVICT_LRU: a full table evicts the voxels used longest ago (ties -> lowest slot), never one the call
+    touches, frees and clears their slots, and counts them; DROP_NEW (the ablation) drops the tokens instead."""
+    L, H, V, G, E, D = 1, 2, 3, 2, 2, 4
+    lru = vx.FullPolicy.EVICT_LRU
+    store = vx.init_voxel_store(L, H, V, G, E, D, jnp.float32)
+    code = lambda *c: jnp.asarray(np.array(c, np.int32))  # noqa: E731
+    yes = lambda n: jnp.ones((n,), bool)  # noqa: E731
+    store, s = vx.assign_slots(store, code(10, 20, 30), yes(3), now=1, when_full=lru)
+    np.testing.assert_array_equal(s, [0, 1, 2])
+    # something in every voxel, so eviction has entries to clear
+    slot = jnp.asarray(np.broadcast_to(np.array([0, 1, 2], np.int32), (L, H, 3)).copy())
+    kv = jnp.ones((L, H, 3, D))
+    store = vx.merge_tokens(store, slot, kv, kv, jnp.zeros((L, H, 3)))
+    assert int(store.n_e) == L * H * 3
+    store, s = vx.assign_slots(store, code(20), yes(1), now=5, when_full=lru)  # touch voxel 20
+    store, s = vx.assign_slots(store, code(40, 30, 50), yes(3), now=6, when_full=lru)
+    # 10 (used at 1) and 20 (used at 5) are evicted, in that order; 30 is touched by the call and stays
+    np.testing.assert_array_equal(s, [0, 2, 1])
+    assert int(store.evicted) == 2 and int(store.dropped) == 0 and int(store.n_used) == 3
+    np.testing.assert_array_equal(vx.lookup_slots(store, code(10, 20, 30, 40, 50)), [-1, -1, 2, 0, 1])
+    np.testing.assert_array_equal(store.slot_code, [40, 50, 30])
+    assert not bool(store.e_valid[:, :, :2].any()) and bool(store.e_valid[:, :, 2, 0].all())
+    assert int(store.n_e) == L * H == int(vx.store_occupancy(store)[1])
+    np.testing.assert_array_equal(store.last_used, [6, 6, 6])
+    drop, s = vx.assign_slots(store, code(60), yes(1), when_full=vx.FullPolicy.DROP_NEW)
+    np.testing.assert_array_equal(s, [-1])
+    assert int(drop.dropped) == 1 and int(drop.evicted) == 2
+
+
+def test_one_voxel_and_spread_tokens_match_reference_with_many_tokens():
+    """Issue 11's worst case: every token of a call in ONE voxel (a long rank loop on a one-group block) and the
+    same tokens spread over distinct voxels, both against the sequential reference."""
+    L, H, V, G, E, D, N = 1, 2, 64, 3, 4, 8, 60
+    rng = np.random.default_rng(12)
+    for slot_hi in (1, V):
+        store = vx.init_voxel_store(L, H, V, G, E, D, jnp.float32)
+        ref = MergeRef(L, H, V, G, E, D)
+        _, k, v, score = _tokens(rng, L, H, N, D, 3, 0.3, 0, 1)
+        slot = np.zeros((L, H, N), np.int32) if slot_hi == 1 else np.broadcast_to(
+            rng.permutation(V)[:N].astype(np.int32), (L, H, N)).copy()
+        store = _run(store, ref, slot, k, v, score, 0.7, MergeWeighting.COSINE_EXP, group_block=8)
+        assert_matches(store, ref)

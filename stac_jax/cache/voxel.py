@@ -1,32 +1,40 @@
 """Long-term spatial token cache: Morton codes, the voxel table, and online token merging.
 
 Implements the "Long-term Spatial Token Caching" of STAC (paper §3.2 and Supplementary B,
-Algorithm 1) for ONE stream, all global-attention layers and heads at once.
+Algorithm 1) for B streams, all global-attention layers and heads at once.
 
-Shape letters: `L` layers, `H` heads, `V` voxel slots, `G` merged representatives per voxel,
-`E` buffered evicted tokens per voxel, `D` head dim, `N` tokens of one call.
+Shape letters: `B` streams, `L` layers, `H` heads, `V` voxel slots, `G` merged representatives
+per voxel, `E` buffered evicted tokens per voxel, `D` head dim, `N` tokens of one call,
+`R` rows (= B·L·H).
 
 Design, all fixed-shape and jittable:
 
 * Voxels. `ijk = floor(xyz / voxel_size)`, each coordinate in [-512, 511] (10 bits signed),
   packed into a 30-bit Morton code (bits of i+512, j+512, k+512 interleaved, x in bit 0).
   Points that are invalid, non-finite or outside that range have no voxel.
-* Table. A map from code to one of V slots: `codes [V]` sorted ascending with an int32-max
-  sentinel for empty entries and a parallel `slot_of [V]`; lookup is `jnp.searchsorted`.
-  New codes of a call take the next free slots in order of their first appearance in the call
-  (lowest token index first). When the table is full, tokens whose voxel is not yet in the
-  table get slot -1 (dropped, not merged) and are counted in `dropped`; existing voxels keep
-  working. Slots are never freed.
+* Store. Every leaf has a leading stream axis B (the public functions also take a store without
+  it: they add and remove the axis). A voxel slot is one page of G + E entries in every
+  (layer, head); V = the number of pages the byte budget buys (`pages_for_budget`).
+* Table. A map from code to slot per stream: `codes [B, V]` sorted ascending with an int32-max
+  sentinel for empty entries and a parallel `slot_of`; lookup is `jnp.searchsorted`;
+  `slot_code [B, V]` is the code each slot holds (-1 = free), so a token that remembers
+  (slot, code) can tell whether its voxel is still there. New codes of a call take the lowest
+  free slots in order of their first appearance in the call (lowest token index first).
+* Full table (`FullPolicy`). EVICT_LRU (the default of the STAC policy): the voxels least
+  recently used (observed or retrieved, `last_used`; ties -> lowest slot) that this call does not
+  touch are evicted, their slots freed and reused, and counted in `evicted`. DROP_NEW (ablation):
+  tokens whose voxel is not yet in the table get slot -1 and are counted in `dropped`.
 * Merging. Per (layer, head, voxel) the dual cache of Algorithm 1: `G` merged representatives
   with cumulative weight `Z` and token count `n`, and a buffer `E` of evicted tokens that have
   not been merged. Tokens of one call are processed in index order within each voxel; voxels
-  are independent, so a `lax.while_loop` over the within-voxel rank r processes the r-th token
-  of every voxel in parallel (see `merge_tokens`).
+  are independent. The batch is folded into the row axis (no vmap of the loops); the state of a
+  block of voxel groups is gathered once, looped over on that small block, and scattered once
+  (see `merge_tokens`), so the cost follows the tokens merged, not the capacity.
 
 Counting rule for `dropped`: it counts tokens, once each, at `assign_slots` time (one voxel
-assignment serves every layer and head): tokens refused because the table was full, plus, when
-the caller passes `valid`, valid tokens without a voxel. `merge_tokens` skips slot -1 entries
-without counting them again (it cannot tell padding from dropped tokens).
+assignment serves every layer and head): tokens refused because the table was full (DROP_NEW),
+plus, when the caller passes `valid`, valid tokens without a voxel. `merge_tokens` skips slot -1
+entries without counting them again (it cannot tell padding from dropped tokens).
 """
 from __future__ import annotations
 
@@ -60,23 +68,29 @@ class MergeWeighting(enum.Enum):
 
 
 class VoxelStore(NamedTuple):
-    """Spatial cache of one stream (no batch axis)."""
+    """Spatial cache of B streams (every leaf has a leading B axis; the public functions also take a
+    store without it). V voxel slots (pages), each with G + E entries per (layer, head)."""
 
-    codes: jax.Array     # [V] int32 sorted Morton codes, EMPTY_CODE for empty entries
-    slot_of: jax.Array   # [V] int32 slot id of codes[i] (-1 for empty entries)
-    slot_ijk: jax.Array  # [V, 3] int32 integer voxel coords of each slot
-    n_used: jax.Array    # [] int32 slots in use
-    g_k: jax.Array       # [L, H, V, G, D] cache dtype, merged representatives (keys)
-    g_v: jax.Array       # [L, H, V, G, D] cache dtype, merged representatives (values)
-    g_z: jax.Array       # [L, H, V, G] f32 cumulative weight Z
-    g_n: jax.Array       # [L, H, V, G] f32 token count n (for the log n bias)
-    g_score: jax.Array   # [L, H, V, G] f32 pivot score (max over everything merged in)
-    g_valid: jax.Array   # [L, H, V, G] bool
-    e_k: jax.Array       # [L, H, V, E, D] cache dtype, buffered evicted tokens (keys)
-    e_v: jax.Array       # [L, H, V, E, D] cache dtype, buffered evicted tokens (values)
-    e_score: jax.Array   # [L, H, V, E] f32
-    e_valid: jax.Array   # [L, H, V, E] bool, always a prefix (the buffer fills in order)
-    dropped: jax.Array   # [] int32 tokens dropped so far (table full / no voxel), see module doc
+    codes: jax.Array      # [B, V] int32 sorted Morton codes, EMPTY_CODE for empty entries
+    slot_of: jax.Array    # [B, V] int32 slot id of codes[i] (-1 for empty entries)
+    slot_code: jax.Array  # [B, V] int32 code held by each slot (-1: free slot)
+    slot_ijk: jax.Array   # [B, V, 3] int32 integer voxel coords of each slot
+    last_used: jax.Array  # [B, V] int32 frame index of the last observation / retrieval of each slot
+    n_used: jax.Array     # [B] int32 slots in use
+    g_k: jax.Array        # [B, L, H, V, G, D] cache dtype, merged representatives (keys)
+    g_v: jax.Array        # [B, L, H, V, G, D] cache dtype, merged representatives (values)
+    g_z: jax.Array        # [B, L, H, V, G] f32 cumulative weight Z
+    g_n: jax.Array        # [B, L, H, V, G] f32 token count n (for the log n bias)
+    g_score: jax.Array    # [B, L, H, V, G] f32 pivot score (max over everything merged in)
+    g_valid: jax.Array    # [B, L, H, V, G] bool
+    e_k: jax.Array        # [B, L, H, V, E, D] cache dtype, buffered evicted tokens (keys)
+    e_v: jax.Array        # [B, L, H, V, E, D] cache dtype, buffered evicted tokens (values)
+    e_score: jax.Array    # [B, L, H, V, E] f32
+    e_valid: jax.Array    # [B, L, H, V, E] bool, always a prefix (the buffer fills in order)
+    n_g: jax.Array        # [B] int32 valid representatives over all (L, H, V) (running count)
+    n_e: jax.Array        # [B] int32 buffered tokens over all (L, H, V) (running count)
+    dropped: jax.Array    # [B] int32 tokens dropped so far (table full / no voxel), see module doc
+    evicted: jax.Array    # [B] int32 voxels evicted so far (EVICT_LRU)
 
 
 def _check_pos_int(name: str, value, minimum: int = 1) -> int:
@@ -218,11 +232,39 @@ def count_no_voxel(valid: jax.Array, has_voxel: jax.Array) -> jax.Array:
 # The store and its table
 # ----------------------------------------------------------------------------------------------
 
+_ENTRY_FIELDS = ("g_k", "g_v", "g_z", "g_n", "g_score", "g_valid", "e_k", "e_v", "e_score", "e_valid")
 
-def init_voxel_store(L: int, H: int, V: int, G: int, E: int, D: int, dtype=jnp.float16) -> VoxelStore:
+
+def _is_batched(store: VoxelStore) -> bool:
+    return store.n_used.ndim == 1
+
+
+def _add_batch(store: VoxelStore) -> VoxelStore:
+    return jax.tree.map(lambda x: x[None], store)
+
+
+def _drop_batch(store: VoxelStore) -> VoxelStore:
+    return jax.tree.map(lambda x: x[0], store)
+
+
+def page_bytes(L: int, H: int, G: int, E: int, D: int, dtype) -> int:
+    """Bytes of one voxel page (G + E entries in every (layer, head), with their table row)."""
+    item = jnp.dtype(dtype).itemsize
+    entries = L * H * ((G + E) * 2 * D * item + G * 3 * 4 + E * 4 + (G + E))
+    return entries + 4 * 4 + 3 * 4 + 4  # codes, slot_of, slot_code, last_used, slot_ijk, ...
+
+
+def pages_for_budget(budget_bytes: int, L: int, H: int, G: int, E: int, D: int, dtype) -> int:
+    """Voxel pages V that fit in `budget_bytes` (at least 1)."""
+    return max(1, int(budget_bytes) // page_bytes(L, H, G, E, D, dtype))
+
+
+def init_voxel_store(L: int, H: int, V: int, G: int, E: int, D: int, dtype=jnp.float16,
+                     batch: int | None = None) -> VoxelStore:
     """An empty store: V voxel slots, each with G representatives and an E-token buffer per (L, H).
 
     G must be >= 2 (re-merging folds one representative into another one) and E >= 1.
+    `batch=None` gives one stream without the B axis; an int gives a leading B axis on every leaf.
     """
     L = _check_pos_int("L", L)
     H = _check_pos_int("H", H)
@@ -230,143 +272,234 @@ def init_voxel_store(L: int, H: int, V: int, G: int, E: int, D: int, dtype=jnp.f
     G = _check_pos_int("G", G, minimum=2)
     E = _check_pos_int("E", E)
     D = _check_pos_int("D", D)
+    b = () if batch is None else (_check_pos_int("batch", batch),)
     dtype = jnp.dtype(dtype)
     if not jnp.issubdtype(dtype, jnp.floating):
         raise TypeError(f"dtype must be a floating dtype, got {dtype}")
-    f32 = jnp.float32
+    f32, i32 = jnp.float32, jnp.int32
     return VoxelStore(
-        codes=jnp.full((V,), EMPTY_CODE, jnp.int32),
-        slot_of=jnp.full((V,), NO_VOXEL, jnp.int32),
-        slot_ijk=jnp.zeros((V, 3), jnp.int32),
-        n_used=jnp.zeros((), jnp.int32),
-        g_k=jnp.zeros((L, H, V, G, D), dtype),
-        g_v=jnp.zeros((L, H, V, G, D), dtype),
-        g_z=jnp.zeros((L, H, V, G), f32),
-        g_n=jnp.zeros((L, H, V, G), f32),
-        g_score=jnp.zeros((L, H, V, G), f32),
-        g_valid=jnp.zeros((L, H, V, G), jnp.bool_),
-        e_k=jnp.zeros((L, H, V, E, D), dtype),
-        e_v=jnp.zeros((L, H, V, E, D), dtype),
-        e_score=jnp.zeros((L, H, V, E), f32),
-        e_valid=jnp.zeros((L, H, V, E), jnp.bool_),
-        dropped=jnp.zeros((), jnp.int32),
+        codes=jnp.full(b + (V,), EMPTY_CODE, i32),
+        slot_of=jnp.full(b + (V,), NO_VOXEL, i32),
+        slot_code=jnp.full(b + (V,), NO_VOXEL, i32),
+        slot_ijk=jnp.zeros(b + (V, 3), i32),
+        last_used=jnp.zeros(b + (V,), i32),
+        n_used=jnp.zeros(b, i32),
+        g_k=jnp.zeros(b + (L, H, V, G, D), dtype),
+        g_v=jnp.zeros(b + (L, H, V, G, D), dtype),
+        g_z=jnp.zeros(b + (L, H, V, G), f32),
+        g_n=jnp.zeros(b + (L, H, V, G), f32),
+        g_score=jnp.zeros(b + (L, H, V, G), f32),
+        g_valid=jnp.zeros(b + (L, H, V, G), jnp.bool_),
+        e_k=jnp.zeros(b + (L, H, V, E, D), dtype),
+        e_v=jnp.zeros(b + (L, H, V, E, D), dtype),
+        e_score=jnp.zeros(b + (L, H, V, E), f32),
+        e_valid=jnp.zeros(b + (L, H, V, E), jnp.bool_),
+        n_g=jnp.zeros(b, i32),
+        n_e=jnp.zeros(b, i32),
+        dropped=jnp.zeros(b, i32),
+        evicted=jnp.zeros(b, i32),
     )
 
 
 def store_dims(store: VoxelStore) -> tuple[int, int, int, int, int, int]:
-    """(L, H, V, G, E, D) of a store, read from its shapes."""
-    L, H, V, G, D = store.g_k.shape
-    E = store.e_k.shape[3]
+    """(L, H, V, G, E, D) of a store (batched or not), read from its shapes."""
+    L, H, V, G, D = store.g_k.shape[-5:]
+    E = store.e_k.shape[-2]
     return L, H, V, G, E, D
 
 
 def check_store(store: VoxelStore) -> None:
-    """Raises if `store` is not a consistent VoxelStore."""
+    """Raises if `store` is not a consistent VoxelStore (with or without the leading B axis)."""
     if not isinstance(store, VoxelStore):
         raise TypeError(f"store must be a VoxelStore, got {type(store).__name__}")
-    if len(store.g_k.shape) != 5 or len(store.e_k.shape) != 5:
-        raise ValueError("store.g_k / store.e_k must be [L, H, V, G|E, D]")
+    b = tuple(store.n_used.shape)
+    if len(b) > 1 or len(store.g_k.shape) != 5 + len(b) or len(store.e_k.shape) != 5 + len(b):
+        raise ValueError("store.g_k / store.e_k must be [(B,) L, H, V, G|E, D] and n_used [] or [B]")
     L, H, V, G, E, D = store_dims(store)
     want = {
-        "codes": ((V,), "int"), "slot_of": ((V,), "int"), "slot_ijk": ((V, 3), "int"),
-        "n_used": ((), "int"), "g_v": ((L, H, V, G, D), "float"),
-        "g_z": ((L, H, V, G), "float"), "g_n": ((L, H, V, G), "float"),
-        "g_score": ((L, H, V, G), "float"), "g_valid": ((L, H, V, G), "bool"),
-        "e_k": ((L, H, V, E, D), "float"), "e_v": ((L, H, V, E, D), "float"),
-        "e_score": ((L, H, V, E), "float"), "e_valid": ((L, H, V, E), "bool"),
-        "dropped": ((), "int"),
+        "codes": ((V,), "int"), "slot_of": ((V,), "int"), "slot_code": ((V,), "int"),
+        "slot_ijk": ((V, 3), "int"), "last_used": ((V,), "int"), "g_k": ((L, H, V, G, D), "float"),
+        "g_v": ((L, H, V, G, D), "float"), "g_z": ((L, H, V, G), "float"),
+        "g_n": ((L, H, V, G), "float"), "g_score": ((L, H, V, G), "float"),
+        "g_valid": ((L, H, V, G), "bool"), "e_k": ((L, H, V, E, D), "float"),
+        "e_v": ((L, H, V, E, D), "float"), "e_score": ((L, H, V, E), "float"),
+        "e_valid": ((L, H, V, E), "bool"),
+        "n_g": ((), "int"), "n_e": ((), "int"), "dropped": ((), "int"), "evicted": ((), "int"),
     }
     for name, (shape, kind) in want.items():
-        _check_array(f"store.{name}", getattr(store, name), shape, kind)
+        _check_array(f"store.{name}", getattr(store, name), b + shape, kind)
     if G < 2:
         raise ValueError(f"store G (representatives per voxel) must be >= 2, got {G}")
 
 
-def lookup_slots(store: VoxelStore, code: jax.Array) -> jax.Array:
-    """[...] int32 codes -> [...] int32 slots of those already in the table, -1 otherwise."""
-    V = store.codes.shape[0]
+def _lookup_b(store: VoxelStore, code: jax.Array) -> jax.Array:
+    """Batched store, code [B, ...] -> slots [B, ...] of those already in the table, -1 otherwise."""
+    V = store.codes.shape[-1]
     q = jnp.where((code >= 0) & (code < CODE_LIMIT), code, EMPTY_CODE).astype(jnp.int32)
-    pos = jnp.clip(jnp.searchsorted(store.codes, q), 0, V - 1)
-    found = (store.codes[pos] == q) & (q != EMPTY_CODE)
-    return jnp.where(found, store.slot_of[pos], NO_VOXEL)
+    flat = q.reshape(q.shape[0], -1)
+    pos = jnp.clip(jax.vmap(jnp.searchsorted)(store.codes, flat), 0, V - 1)  # [B, M]
+    found = (jnp.take_along_axis(store.codes, pos, axis=1) == flat) & (flat != EMPTY_CODE)
+    slot = jnp.where(found, jnp.take_along_axis(store.slot_of, pos, axis=1), NO_VOXEL)
+    return slot.reshape(q.shape)
 
 
-@jax.jit
-def _assign_slots(store: VoxelStore, code, has_voxel, valid):
+def lookup_slots(store: VoxelStore, code: jax.Array) -> jax.Array:
+    """[(B,) ...] int32 codes -> slots of those already in the table, -1 otherwise."""
+    if _is_batched(store):
+        return _lookup_b(store, code)
+    return _lookup_b(_add_batch(store), code[None])[0]
+
+
+def _evict_lru(store: VoxelStore, hit, deficit, n_cand: int) -> VoxelStore:
+    """Evicts up to `deficit [B]` in-use voxels not in `hit [B, V]`, least recently used first
+    (ties -> lowest slot): frees their slots, clears their entries, drops their codes."""
+    B, V = store.codes.shape
+    bi = jnp.arange(B, dtype=jnp.int32)[:, None]
+    int_max = jnp.int32(np.iinfo(np.int32).max)
+    lru_key = jnp.where((store.slot_code >= 0) & ~hit, store.last_used, int_max)  # [B, V]
+    iota = jnp.broadcast_to(jnp.arange(V, dtype=jnp.int32), (B, V))
+    key_sorted, order = jax.lax.sort((lru_key, iota), dimension=1, num_keys=2)  # V ints per stream
+    rank = jnp.arange(n_cand, dtype=jnp.int32)[None, :]
+    ev = (rank < deficit[:, None]) & (key_sorted[:, :n_cand] < int_max)  # [B, n_cand]
+    ev_slot = jnp.where(ev, order[:, :n_cand], V)
+    gone_g = jnp.sum(store.g_valid.at[bi, :, :, ev_slot].get(mode="fill", fill_value=False),
+                     axis=(1, 2, 3, 4), dtype=jnp.int32)
+    gone_e = jnp.sum(store.e_valid.at[bi, :, :, ev_slot].get(mode="fill", fill_value=False),
+                     axis=(1, 2, 3, 4), dtype=jnp.int32)
+    is_ev = jnp.zeros((B, V), jnp.bool_).at[bi, ev_slot].set(True, mode="drop")
+    removed = jnp.take_along_axis(is_ev, jnp.clip(store.slot_of, 0, V - 1), axis=1) & (store.slot_of >= 0)
+    n_ev = jnp.sum(ev, axis=1, dtype=jnp.int32)
+    return store._replace(
+        codes=jnp.where(removed, EMPTY_CODE, store.codes),
+        slot_of=jnp.where(removed, NO_VOXEL, store.slot_of),
+        slot_code=store.slot_code.at[bi, ev_slot].set(NO_VOXEL, mode="drop"),
+        g_valid=store.g_valid.at[bi, :, :, ev_slot].set(False, mode="drop"),
+        e_valid=store.e_valid.at[bi, :, :, ev_slot].set(False, mode="drop"),
+        n_used=store.n_used - n_ev, n_g=store.n_g - gone_g, n_e=store.n_e - gone_e,
+        evicted=store.evicted + n_ev,
+    )
+
+
+def _assign_slots_impl(store: VoxelStore, code, has_voxel, valid, now, evict: bool):
     TRACE_COUNTS["assign_slots"] += 1
-    V = store.codes.shape[0]
-    N = code.shape[0]
-    has = has_voxel & (code >= 0) & (code < CODE_LIMIT)  # [N]
-    known = jnp.where(has, lookup_slots(store, code), NO_VOXEL)  # [N]
+    B, V = store.codes.shape
+    N = code.shape[1]
+    bi = jnp.arange(B, dtype=jnp.int32)[:, None]
+    has = has_voxel & (code >= 0) & (code < CODE_LIMIT)  # [B, N]
+    known = jnp.where(has, _lookup_b(store, code), NO_VOXEL)  # [B, N]
     is_new = has & (known < 0)
 
     # Sort the new tokens by (code, index): each run of equal codes is one new voxel, and its
     # first element is the token where that voxel first appears in this call.
-    idx = jnp.arange(N, dtype=jnp.int32)
+    idx = jnp.broadcast_to(jnp.arange(N, dtype=jnp.int32), (B, N))
     key = jnp.where(is_new, code, EMPTY_CODE).astype(jnp.int32)
-    s_code, s_idx = jax.lax.sort((key, idx), num_keys=2)  # [N], [N]
-    prev = jnp.concatenate([jnp.full((1,), EMPTY_CODE, jnp.int32), s_code[:-1]])
-    s_first = (s_code != EMPTY_CODE) & (s_code != prev)  # [N] run starts
+    s_code, s_idx = jax.lax.sort((key, idx), dimension=1, num_keys=2)  # [B, N]
+    prev = jnp.concatenate([jnp.full((B, 1), EMPTY_CODE, jnp.int32), s_code[:, :-1]], axis=1)
+    s_first = (s_code != EMPTY_CODE) & (s_code != prev)  # [B, N] run starts
     # Token n is the first appearance of a new voxel -> mark; rank new voxels by that token.
-    first_mark = jnp.zeros((N,), jnp.int32).at[s_idx].set(s_first.astype(jnp.int32))
-    rank_at_token = jnp.cumsum(first_mark) - 1  # [N] rank if token n is a first appearance
+    first_mark = jnp.zeros((B, N), jnp.int32).at[bi, s_idx].set(s_first.astype(jnp.int32))
+    rank_at_token = jnp.cumsum(first_mark, axis=1) - 1  # [B, N]
     # Each sorted position inherits the rank of its run's first token.
-    run_start = jax.lax.cummax(jnp.where(s_first, jnp.arange(N, dtype=jnp.int32), -1))
-    run_rank = rank_at_token[s_idx[jnp.maximum(run_start, 0)]]  # [N] sorted order
-    free = V - store.n_used
-    accepted = (s_code != EMPTY_CODE) & (run_rank < free)  # [N] sorted order
-    new_slot_sorted = jnp.where(accepted, store.n_used + run_rank, NO_VOXEL)
-    new_slot = jnp.full((N,), NO_VOXEL, jnp.int32).at[s_idx].set(new_slot_sorted)  # [N]
-    slot = jnp.where(known >= 0, known, new_slot)  # [N]
+    run_start = jax.lax.cummax(jnp.where(s_first, idx, -1), axis=1)
+    run_rank = jnp.take_along_axis(rank_at_token, jnp.take_along_axis(s_idx, jnp.maximum(run_start, 0), 1), 1)
+    if evict:
+        n_new = jnp.sum(s_first, axis=1, dtype=jnp.int32)
+        hit = jnp.zeros((B, V), jnp.bool_).at[bi, jnp.where(known >= 0, known, V)].set(True, mode="drop")
+        store = _evict_lru(store, hit, jnp.maximum(n_new - (V - store.n_used), 0), min(N, V))
 
-    # Insert the accepted new codes, one entry per new voxel, and re-sort the table.
-    ins = s_first & accepted  # [N] sorted order
-    ins_code = jnp.where(ins, s_code, EMPTY_CODE)
-    ins_slot = jnp.where(ins, new_slot_sorted, NO_VOXEL)
-    all_codes = jnp.concatenate([store.codes, ins_code])  # [V + N]
-    all_slots = jnp.concatenate([store.slot_of, ins_slot])
-    all_codes, all_slots = jax.lax.sort((all_codes, all_slots), num_keys=1)
-    slot_ijk = store.slot_ijk.at[jnp.where(ins, new_slot_sorted, V)].set(
-        _decode(s_code), mode="drop"
-    )
-    n_new = jnp.sum(ins, dtype=jnp.int32)
-    refused = jnp.sum(is_new & (slot < 0), dtype=jnp.int32)
-    no_voxel = jnp.sum(valid & ~has, dtype=jnp.int32)
+    # New voxel of rank r takes the r-th lowest free slot.
+    free = store.slot_code < 0  # [B, V]
+    free_rank = jnp.cumsum(free, axis=1, dtype=jnp.int32) - 1
+    free_ids = jnp.full((B, N), V, jnp.int32).at[bi, jnp.where(free & (free_rank < N), free_rank, N)].set(
+        jnp.broadcast_to(jnp.arange(V, dtype=jnp.int32), (B, V)), mode="drop")
+    accepted = (s_code != EMPTY_CODE) & (run_rank < (V - store.n_used)[:, None])  # [B, N] sorted order
+    new_slot_sorted = jnp.where(accepted, jnp.take_along_axis(free_ids, jnp.clip(run_rank, 0, N - 1), 1),
+                                NO_VOXEL)
+    new_slot = jnp.full((B, N), NO_VOXEL, jnp.int32).at[bi, s_idx].set(new_slot_sorted)  # [B, N]
+    slot = jnp.where(known >= 0, known, new_slot)  # [B, N]
+
+    # Insert the accepted new codes, one entry per new voxel, and re-sort the table (V + N ints).
+    ins = s_first & accepted  # [B, N] sorted order
+    ins_dst = jnp.where(ins, new_slot_sorted, V)
+    all_codes = jnp.concatenate([store.codes, jnp.where(ins, s_code, EMPTY_CODE)], axis=1)  # [B, V + N]
+    all_slots = jnp.concatenate([store.slot_of, jnp.where(ins, new_slot_sorted, NO_VOXEL)], axis=1)
+    all_codes, all_slots = jax.lax.sort((all_codes, all_slots), dimension=1, num_keys=1)
+    n_new = jnp.sum(ins, axis=1, dtype=jnp.int32)
+    refused = jnp.sum(is_new & (slot < 0), axis=1, dtype=jnp.int32)
+    no_voxel = jnp.sum(valid & ~has, axis=1, dtype=jnp.int32)
     store = store._replace(
-        codes=all_codes[:V],
-        slot_of=all_slots[:V],
-        slot_ijk=slot_ijk,
+        codes=all_codes[:, :V],
+        slot_of=all_slots[:, :V],
+        slot_code=store.slot_code.at[bi, ins_dst].set(s_code, mode="drop"),
+        slot_ijk=store.slot_ijk.at[bi, ins_dst].set(_decode(s_code), mode="drop"),
+        last_used=store.last_used.at[bi, jnp.where(slot >= 0, slot, V)].set(
+            jnp.broadcast_to(now[:, None], (B, N)), mode="drop"),
         n_used=store.n_used + n_new,
         dropped=store.dropped + refused + no_voxel,
     )
     return store, slot
 
 
+_assign_slots_jit = jax.jit(_assign_slots_impl, static_argnames=("evict",))
+
+
+class FullPolicy(enum.Enum):
+    """What happens to a token whose voxel is new when every voxel slot is in use."""
+
+    EVICT_LRU = "evict_lru"  # evict the least recently used voxels (observed or retrieved), reuse their slots
+    DROP_NEW = "drop_new"    # ablation: drop the token (counted in `dropped`); slots are never freed
+
+
 def assign_slots(
-    store: VoxelStore, code: jax.Array, has_voxel: jax.Array, *, valid: jax.Array | None = None
+    store: VoxelStore, code: jax.Array, has_voxel: jax.Array, *, valid: jax.Array | None = None,
+    now: jax.Array | None = None, when_full: FullPolicy = FullPolicy.DROP_NEW,
 ) -> tuple[VoxelStore, jax.Array]:
-    """Looks up / inserts the voxels of N tokens.
+    """Looks up / inserts the voxels of N tokens (per stream).
 
     Args:
-      store: the VoxelStore.
-      code: [N] int32 Morton codes (from `voxelize`).
-      has_voxel: [N] bool; entries without a voxel (or with a code outside [0, 2**30)) get -1.
-      valid: optional [N] bool; if given, valid tokens without a voxel are added to `dropped`.
+      store: the VoxelStore (with or without the B axis; the arrays below follow it).
+      code: [(B,) N] int32 Morton codes (from `voxelize`).
+      has_voxel: [(B,) N] bool; entries without a voxel (or with a code outside [0, 2**30)) get -1.
+      valid: optional [(B,) N] bool; if given, valid tokens without a voxel are added to `dropped`.
+      now: optional [(B,)] int32 time stamp (frame index) written to `last_used` of every slot the
+        call touches (default 0).
+      when_full: FullPolicy (static).
 
     Returns:
-      (store, slot [N] int32). The same code always gets the same slot. New voxels take the next
-      free slots in order of first appearance; when the table is full, tokens of voxels not in
-      the table get -1 and are added to `store.dropped`. Call once per token (it counts).
+      (store, slot [(B,) N] int32). The same code always gets the same slot. New voxels take the
+      lowest free slots in order of first appearance. When the table is full: EVICT_LRU first
+      evicts the least recently used voxels this call does not touch (as many as needed, counted
+      in `store.evicted`); DROP_NEW gives -1 to tokens of voxels not in the table and adds them
+      to `store.dropped`. Call once per token (it counts).
     """
     check_store(store)
-    _check_array("code", code, (None,), "int")
-    N = code.shape[0]
-    _check_array("has_voxel", has_voxel, (N,), "bool")
+    batched = _is_batched(store)
+    bshape = tuple(store.n_used.shape)
+    _check_array("code", code, bshape + (None,), "int")
+    N = code.shape[-1]
+    _check_array("has_voxel", has_voxel, bshape + (N,), "bool")
     if valid is None:
-        valid = jnp.zeros((N,), jnp.bool_)
+        valid = jnp.zeros(bshape + (N,), jnp.bool_)
     else:
-        _check_array("valid", valid, (N,), "bool")
-    return _assign_slots(store, code.astype(jnp.int32), has_voxel, valid)
+        _check_array("valid", valid, bshape + (N,), "bool")
+    now = jnp.zeros(bshape, jnp.int32) if now is None else jnp.broadcast_to(jnp.asarray(now, jnp.int32), bshape)
+    if not isinstance(when_full, FullPolicy):
+        raise TypeError(f"when_full must be a FullPolicy, got {when_full!r}")
+    evict = when_full is FullPolicy.EVICT_LRU
+    if batched:
+        return _assign_slots_jit(store, code.astype(jnp.int32), has_voxel, valid, now, evict=evict)
+    out, slot = _assign_slots_jit(_add_batch(store), code.astype(jnp.int32)[None], has_voxel[None], valid[None],
+                                  now[None], evict=evict)
+    return _drop_batch(out), slot[0]
+
+
+def touch(store: VoxelStore, slot: jax.Array, ok: jax.Array, now: jax.Array) -> VoxelStore:
+    """Batched store: `last_used[b, slot[b, i]] = now[b]` where ok (slot [B, M], ok [B, M], now [B])."""
+    B, V = store.codes.shape
+    bi = jnp.arange(B, dtype=jnp.int32)[:, None]
+    dst = jnp.where(ok & (slot >= 0) & (slot < V), slot, V)
+    return store._replace(last_used=store.last_used.at[bi, dst].set(
+        jnp.broadcast_to(now[:, None], dst.shape), mode="drop"))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -405,33 +538,6 @@ def _weight(cos: jax.Array, weighting: MergeWeighting) -> jax.Array:
     if weighting is MergeWeighting.UNIFORM:
         return jnp.ones_like(cos)
     return jnp.exp(cos)
-
-
-def _group_tokens(slot: jax.Array, V: int, n_groups: int):
-    """Groups the tokens of each (layer, head) by voxel slot.
-
-    slot [L, H, N] int32 (outside [0, V) = ignored) ->
-      s_idx [L, H, N] token indices sorted by (slot, index),
-      g_start [L, H, Ng] offset of each group in s_idx, g_count [L, H, Ng] tokens in it (0 for
-      unused groups), g_slot [L, H, Ng] its voxel slot (V for unused groups).
-    """
-    L, H, N = slot.shape
-    key = jnp.where((slot >= 0) & (slot < V), slot, V).astype(jnp.int32)
-    iota = jnp.broadcast_to(jnp.arange(N, dtype=jnp.int32), (L, H, N))
-    s_slot, s_idx = jax.lax.sort((key, iota), dimension=2, num_keys=2)  # [L, H, N]
-    in_voxel = s_slot < V
-    prev = jnp.concatenate([jnp.full((L, H, 1), -1, jnp.int32), s_slot[..., :-1]], axis=2)
-    is_start = in_voxel & (s_slot != prev)
-    gid = jnp.cumsum(is_start.astype(jnp.int32), axis=2) - 1  # [L, H, N]
-    li = jnp.arange(L)[:, None, None]
-    hi = jnp.arange(H)[None, :, None]
-    start_dst = jnp.where(is_start, gid, n_groups)
-    g_start = jnp.zeros((L, H, n_groups), jnp.int32).at[li, hi, start_dst].set(iota, mode="drop")
-    g_slot = jnp.full((L, H, n_groups), V, jnp.int32).at[li, hi, start_dst].set(s_slot, mode="drop")
-    g_count = jnp.zeros((L, H, n_groups), jnp.int32).at[
-        li, hi, jnp.where(in_voxel, gid, n_groups)
-    ].add(1, mode="drop")
-    return s_idx, g_start, g_count, g_slot
 
 
 def _merge_step(state: dict, km, vm, sm, active, lam, weighting: MergeWeighting) -> dict:
@@ -517,76 +623,109 @@ def _merge_step(state: dict, km, vm, sm, active, lam, weighting: MergeWeighting)
                 e_k=Ek, e_v=Ev, e_score=Es, e_valid=Eval)
 
 
-_MERGE_FIELDS = ("g_k", "g_v", "g_z", "g_n", "g_score", "g_valid", "e_k", "e_v", "e_score", "e_valid")
+_MERGE_FIELDS = _ENTRY_FIELDS
 _FLOAT_FIELDS = ("g_k", "g_v", "e_k", "e_v")
 
 
-def _merge_tokens_impl(
-    store: VoxelStore, slot, k, v, score, lam, weighting: MergeWeighting, group_block: int
-):
+def _group_tokens(slot: jax.Array, V: int, n_groups: int):
+    """Groups the tokens of each row by voxel slot, largest groups first.
+
+    slot [R, N] int32 (outside [0, V) = ignored) ->
+      s_idx [R, N] token indices sorted by (slot, index),
+      g_start [R, Ng] offset of each group in s_idx, g_count [R, Ng] tokens in it (0 for unused
+      groups), g_slot [R, Ng] its voxel slot (V for unused groups); groups by count descending.
+    """
+    R, N = slot.shape
+    key = jnp.where((slot >= 0) & (slot < V), slot, V).astype(jnp.int32)
+    iota = jnp.broadcast_to(jnp.arange(N, dtype=jnp.int32), (R, N))
+    s_slot, s_idx = jax.lax.sort((key, iota), dimension=1, num_keys=2)  # [R, N]
+    in_voxel = s_slot < V
+    prev = jnp.concatenate([jnp.full((R, 1), -1, jnp.int32), s_slot[:, :-1]], axis=1)
+    is_start = in_voxel & (s_slot != prev)
+    gid = jnp.cumsum(is_start.astype(jnp.int32), axis=1) - 1  # [R, N]
+    ri = jnp.arange(R, dtype=jnp.int32)[:, None]
+    start_dst = jnp.where(is_start, gid, n_groups)
+    g_start = jnp.zeros((R, n_groups), jnp.int32).at[ri, start_dst].set(iota, mode="drop")
+    g_slot = jnp.full((R, n_groups), V, jnp.int32).at[ri, start_dst].set(s_slot, mode="drop")
+    g_count = jnp.zeros((R, n_groups), jnp.int32).at[ri, jnp.where(in_voxel, gid, n_groups)].add(1, mode="drop")
+    neg_count, g_start, g_slot = jax.lax.sort((-g_count, g_start, g_slot), dimension=1, num_keys=1)
+    return s_idx, g_start, -neg_count, g_slot
+
+
+def _geometric_blocks(n_groups: int, cap: int) -> list[tuple[int, int]]:
+    """(offset, size) blocks 1, 1, 2, 4, ... up to `cap`, covering [0, min(n_groups, ...))."""
+    blocks, lo, size = [], 0, 1
+    while lo < n_groups and size <= cap:
+        blocks.append((lo, min(size, n_groups - lo)))
+        lo += size
+        size = size if lo == 1 else 2 * size
+    return blocks
+
+
+def _merge_tokens_impl(store: VoxelStore, slot, k, v, score, lam, weighting: MergeWeighting, group_block: int):
     TRACE_COUNTS["merge_tokens"] += 1
     L, H, V, G, E, D = store_dims(store)
-    N = slot.shape[2]
-    Ng = min(N, V)  # distinct voxels per (layer, head) in one call
-    s_idx, g_start, g_count, g_slot = _group_tokens(slot, V, Ng)
-    # Largest groups first, so each block of groups needs few rank iterations.
-    neg_count, g_start, g_slot = jax.lax.sort((-g_count, g_start, g_slot), dimension=2, num_keys=1)
-    g_count = -neg_count
-    Bg = min(group_block, Ng)
-    n_blocks = -(-Ng // Bg)
-    pad = n_blocks * Bg - Ng
-    g_start = jnp.pad(g_start, ((0, 0), (0, 0), (0, pad)))
-    g_count = jnp.pad(g_count, ((0, 0), (0, 0), (0, pad)))
-    g_slot = jnp.pad(g_slot, ((0, 0), (0, 0), (0, pad)), constant_values=V)
-    used_blocks = -(-jnp.max(jnp.sum(g_count > 0, axis=2)) // Bg)  # [] blocks holding a group
-
-    # Flat row ids: store rows (l, h, s) -> (l*H + h)*V + s, token rows (l, h, n) -> (l*H + h)*N + n.
-    lh = (jnp.arange(L, dtype=jnp.int32)[:, None, None] * H
-          + jnp.arange(H, dtype=jnp.int32)[None, :, None])  # [L, H, 1]
-    k32 = k.astype(jnp.float32).reshape(L * H * N, D)
-    v32 = v.astype(jnp.float32).reshape(L * H * N, D)
-    s32 = score.astype(jnp.float32).reshape(L * H * N)
+    B, N = slot.shape[0], slot.shape[-1]
+    R = B * L * H
+    Ng = min(N, V)  # distinct voxels per row in one call
+    s_idx, g_start, g_count, g_slot = _group_tokens(slot.reshape(R, N), V, Ng)
+    row_base = jnp.arange(R, dtype=jnp.int32)[:, None] * V  # flat store rows: r*V + slot
+    tok_base = jnp.arange(R, dtype=jnp.int32)[:, None] * N  # flat token rows: r*N + n
+    k32 = k.astype(jnp.float32).reshape(R * N, D)
+    v32 = v.astype(jnp.float32).reshape(R * N, D)
+    s32 = score.astype(jnp.float32).reshape(R * N)
     lam = jnp.asarray(lam, jnp.float32)
+    fields = {name: getattr(store, name).reshape((R * V,) + getattr(store, name).shape[4:])
+              for name in _MERGE_FIELDS}  # [R*V, G|E, (D)]
 
-    def run_block(b, fields):
-        # The b-th block of Bg groups of every (layer, head): [L, H, Bg].
-        start = jax.lax.dynamic_slice_in_dim(g_start, b * Bg, Bg, axis=2)
-        count = jax.lax.dynamic_slice_in_dim(g_count, b * Bg, Bg, axis=2)
-        slot_b = jax.lax.dynamic_slice_in_dim(g_slot, b * Bg, Bg, axis=2)
-        row = lh * V + jnp.minimum(slot_b, V - 1)  # [L, H, Bg]
+    def per_stream(x):  # [R, S, G|E] bool -> [B] int32
+        return jnp.sum(x.reshape(B, -1), axis=1, dtype=jnp.int32)
+
+    def run_block(fields, n_g, n_e, start, count, slot_b):
+        """Gathers the groups' state once, runs the rank loop on it, scatters it back once."""
+        row = row_base + jnp.minimum(slot_b, V - 1)  # [R, S]; unused groups read slot V-1, unchanged
+        state = {name: (x[row].astype(jnp.float32) if name in _FLOAT_FIELDS else x[row])
+                 for name, x in fields.items()}  # each [R, S, G|E, (D)]
+        n_g = n_g - per_stream(state["g_valid"])
+        n_e = n_e - per_stream(state["e_valid"])
 
         def body(carry):
-            r, fields = carry
-            active = r < count  # [L, H, Bg]
+            r, st = carry
+            active = r < count  # [R, S]
             pos = jnp.minimum(start + r, N - 1)
-            tok = lh * N + jnp.take_along_axis(s_idx, pos, axis=2)  # [L, H, Bg] flat token rows
-            state = {name: x[row] for name, x in fields.items()}  # each [L, H, Bg, G|E, (D)]
-            state = {name: (x.astype(jnp.float32) if name in _FLOAT_FIELDS else x)
-                     for name, x in state.items()}
-            new = _merge_step(state, k32[tok], v32[tok], s32[tok], active, lam, weighting)
-            dst = jnp.where(active, row, L * H * V)  # inactive groups are dropped
-            fields = {name: x.at[dst].set(new[name].astype(x.dtype), mode="drop")
-                      for name, x in fields.items()}
-            return r + 1, fields
+            tok = tok_base + jnp.take_along_axis(s_idx, pos, axis=1)  # [R, S] flat token rows
+            return r + 1, _merge_step(st, k32[tok], v32[tok], s32[tok], active, lam, weighting)
 
         max_count = jnp.max(count)
-        _, fields = jax.lax.while_loop(
-            lambda carry: carry[0] < max_count, body, (jnp.zeros((), jnp.int32), fields)
-        )
-        return fields
+        _, state = jax.lax.while_loop(lambda c: c[0] < max_count, body, (jnp.zeros((), jnp.int32), state))
+        dst = jnp.where(count > 0, row, R * V)  # unused groups are dropped
+        fields = {name: x.at[dst].set(state[name].astype(x.dtype), mode="drop") for name, x in fields.items()}
+        return fields, n_g + per_stream(state["g_valid"]), n_e + per_stream(state["e_valid"])
 
-    fields = {}
-    for name in _MERGE_FIELDS:
-        x = getattr(store, name)
-        fields[name] = x.reshape((L * H * V,) + x.shape[3:])  # [L*H*V, G|E, (D)]
-    _, fields = jax.lax.while_loop(
-        lambda carry: carry[0] < used_blocks,
-        lambda carry: (carry[0] + 1, run_block(carry[0], carry[1])),
-        (jnp.zeros((), jnp.int32), fields),
-    )
-    return store._replace(**{
-        name: x.reshape(getattr(store, name).shape) for name, x in fields.items()
-    })
+    # Groups are sorted by size, so blocks of sizes 1, 1, 2, 4, ... cost at most ~3x the tokens merged
+    # (a block's trip count is its first group's size); past `group_block`, equal blocks in a while_loop.
+    n_g, n_e = store.n_g, store.n_e
+    blocks = _geometric_blocks(Ng, group_block)
+    for lo, size in blocks:
+        fields, n_g, n_e = run_block(fields, n_g, n_e, *(x[:, lo:lo + size] for x in (g_start, g_count, g_slot)))
+    lo = sum(s for _, s in blocks)
+    if lo < Ng:
+        Bg = group_block
+        n_rest = -(-(Ng - lo) // Bg)
+        pad = lo + n_rest * Bg - Ng
+        padded = [jnp.pad(x, ((0, 0), (0, pad)), constant_values=c)
+                  for x, c in ((g_start, 0), (g_count, 0), (g_slot, V))]
+        used_blocks = -(-(jnp.max(jnp.sum(g_count > 0, axis=1)) - lo) // Bg)
+
+        def outer(carry):
+            i, fields, n_g, n_e = carry
+            part = (jax.lax.dynamic_slice_in_dim(x, lo + i * Bg, Bg, axis=1) for x in padded)
+            return (i + 1,) + run_block(fields, n_g, n_e, *part)
+
+        _, fields, n_g, n_e = jax.lax.while_loop(lambda c: c[0] < used_blocks, outer,
+                                                 (jnp.zeros((), jnp.int32), fields, n_g, n_e))
+    return store._replace(n_g=n_g, n_e=n_e, **{
+        name: x.reshape(getattr(store, name).shape) for name, x in fields.items()})
 
 
 _merge_tokens_jit = jax.jit(_merge_tokens_impl, static_argnames=("weighting", "group_block"))
@@ -601,12 +740,12 @@ def merge_tokens(
     *,
     lam=0.8,
     weighting: MergeWeighting = MergeWeighting.COSINE_EXP,
-    group_block: int = 256,
+    group_block: int = 64,
 ) -> VoxelStore:
     """Merges evicted tokens into their voxels (Algorithm 1 of the paper, Supplementary B).
 
-    Per (layer, head, voxel), the tokens of this call are processed in index order n = 0..N-1
-    (voxels are independent). For a token m with key k_m:
+    Per (stream, layer, head, voxel), the tokens of this call are processed in index order
+    n = 0..N-1 (voxels are independent). For a token m with key k_m:
       * if G is nonempty: p = argmax cos_k(m, G) (ties -> lower index); if cos >= lam, merge
         G_p <- (Z_p G_p + w m) / (Z_p + w) for k and v, Z_p += w, n_p += 1, w = exp(cos),
         score_p = max(score_p, score_m); otherwise append m to E. If G is empty, append to E.
@@ -622,30 +761,35 @@ def merge_tokens(
     rounded to the cache dtype when stored.
 
     Args:
-      store: the VoxelStore.
-      slot: [L, H, N] int32 voxel slot of each token; -1 (or anything outside [0, V)) = ignored,
+      store: the VoxelStore (with or without the B axis; the arrays below follow it).
+      slot: [(B,) L, H, N] int32 voxel slot of each token; -1 (or anything outside [0, V)) = ignored,
         not counted (see the module doc for `dropped`).
-      k, v: [L, H, N, D] the tokens' keys and values.
-      score: [L, H, N] float importance scores (used for the aggregation pivot).
+      k, v: [(B,) L, H, N, D] the tokens' keys and values.
+      score: [(B,) L, H, N] float importance scores (used for the aggregation pivot).
       lam: similarity threshold (traced: changing it does not recompile).
       weighting: MergeWeighting.
-      group_block: static; voxels per (layer, head) processed together (bounds the working set
-        to about L*H*group_block*(G+E)*D*2 float32 per rank step; the result does not depend on it).
+      group_block: static; the largest block of voxel groups processed together (bounds the
+        working set to about B*L*H*group_block*(G+E)*D*2 float32; the result does not depend on it).
 
-    Implementation: tokens are sorted by (slot, index) per (layer, head) and grouped by voxel;
-    groups are ordered by size and cut into blocks of `group_block`. For each block (an outer
-    `lax.while_loop` over the blocks in use), a `lax.while_loop` over the within-voxel rank r
-    (trip count = the block's largest group) processes, in parallel for every voxel of the block,
-    its r-th token: gather the voxel's state, apply `_merge_step`, scatter it back (distinct
-    voxels, so no write conflicts). Not donated: jit the caller with the store donated.
+    Implementation: the batch is folded into the row axis (R = B*L*H rows). Tokens are sorted by
+    (slot, index) per row and grouped by voxel; groups are ordered by size (largest first) and cut
+    into blocks of sizes 1, 1, 2, 4, ... up to `group_block`, then equal blocks. For each block
+    the groups' state is gathered ONCE, a `lax.while_loop` over the within-voxel rank r (trip
+    count = the block's largest group) processes the r-th token of every group of the block on
+    that small gathered block, and the state is scattered back ONCE (distinct voxels, so no
+    write conflicts). The sum over blocks of size x trip count is at most about 3x the number of
+    tokens merged, so one voxel receiving every token costs about what spreading them does.
+    Not donated: jit the caller with the store donated.
     """
     check_store(store)
     L, H, V, G, E, D = store_dims(store)
-    _check_array("slot", slot, (L, H, None), "int")
-    N = slot.shape[2]
-    _check_array("k", k, (L, H, N, D), "float")
-    _check_array("v", v, (L, H, N, D), "float")
-    _check_array("score", score, (L, H, N), "float")
+    batched = _is_batched(store)
+    bshape = tuple(store.n_used.shape)
+    _check_array("slot", slot, bshape + (L, H, None), "int")
+    N = slot.shape[-1]
+    _check_array("k", k, bshape + (L, H, N, D), "float")
+    _check_array("v", v, bshape + (L, H, N, D), "float")
+    _check_array("score", score, bshape + (L, H, N), "float")
     if not isinstance(weighting, MergeWeighting):
         raise TypeError(f"weighting must be a MergeWeighting, got {weighting!r}")
     if isinstance(lam, (int, float, np.number)) and not math.isfinite(lam):
@@ -653,8 +797,12 @@ def merge_tokens(
     group_block = _check_pos_int("group_block", group_block)
     if N == 0:
         return store
-    return _merge_tokens_jit(store, slot.astype(jnp.int32), k, v, score, lam,
-                             weighting=weighting, group_block=group_block)
+    args = (slot.astype(jnp.int32), k, v, score)
+    if batched:
+        return _merge_tokens_jit(store, *args, lam, weighting=weighting, group_block=group_block)
+    out = _merge_tokens_jit(_add_batch(store), *(x[None] for x in args), lam, weighting=weighting,
+                            group_block=group_block)
+    return _drop_batch(out)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -663,13 +811,17 @@ def merge_tokens(
 
 
 def active_voxels(store: VoxelStore) -> jax.Array:
-    """[] int32: voxel slots in use."""
+    """[(B,)] int32: voxel slots in use."""
     return store.n_used
 
 
 def store_occupancy(store: VoxelStore) -> tuple[jax.Array, jax.Array]:
-    """(n_g [] int32, n_e [] int32): valid representatives / buffered tokens over all L, H, V."""
-    return (jnp.sum(store.g_valid, dtype=jnp.int32), jnp.sum(store.e_valid, dtype=jnp.int32))
+    """(n_g, n_e) [(B,)] int32 recounted from the flags: valid representatives / buffered tokens.
+
+    A whole-store reduction, for checks; the STAC step reads the running counters `store.n_g`,
+    `store.n_e` instead (kept up to date by `merge_tokens` and eviction)."""
+    axes = tuple(range(store.g_valid.ndim - 4, store.g_valid.ndim))
+    return (jnp.sum(store.g_valid, axis=axes, dtype=jnp.int32), jnp.sum(store.e_valid, axis=axes, dtype=jnp.int32))
 
 
 def voxel_store_bytes(store: VoxelStore) -> int:
