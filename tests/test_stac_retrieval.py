@@ -190,7 +190,7 @@ def test_retrieval_compiles_once():
         rt.retrieve(store, sel, 17)
         if i == 0:
             first = dict(rt.TRACE_COUNTS)
-    for name in ("neighbor_voxels", "retrieve"):
+    for name in ("neighbor_slots", "retrieve"):
         assert first[name] - before.get(name, 0) <= 1
         assert rt.TRACE_COUNTS[name] == first[name], name
 
