@@ -7,7 +7,7 @@ import json
 from typing import Any, Mapping, Sequence
 
 from stac_jax.cache.temporal import SelectionMode  # noqa: F401  (re-exported: the ablation enums)
-from stac_jax.cache.voxel import MergeWeighting  # noqa: F401
+from stac_jax.cache.voxel import FullPolicy, MergeWeighting, pages_for_budget  # noqa: F401
 
 
 class ModelKind(enum.Enum):
@@ -139,7 +139,10 @@ class StacOptions:
     anchor_frames: float = 2.0  # 25% of the budget, in frame-token units
     retrieval_frames: float = 2.0  # 25% of the budget, in frame-token units
     conf_threshold: float = 2.0  # point confidence needed to place a token in a voxel (authors' default)
-    max_voxels: int = 2048  # voxel table capacity V (table full: new voxels are dropped)
+    store_budget_bytes: int = 1_500_000_000  # voxel store budget: V = min(max_voxels, budget // bytes per voxel page)
+    max_voxels: int = 4096  # cap on the voxel table V (binds for small models; the budget binds at the released size)
+    when_full: FullPolicy = FullPolicy.EVICT_LRU  # store full: evict least recently used voxels (DROP_NEW: ablation)
+    retrieval_voxels: int = 2048  # S: most neighbour voxels read per step (the lowest slots are kept beyond it)
     use_anchors: bool = True  # ablation AC
     use_spatial: bool = True  # ablation SC
     count_bias: bool = True  # ablation CB
@@ -157,11 +160,17 @@ class StacOptions:
         if self.merged_per_voxel < 2:
             raise ValueError("merged_per_voxel (|G|) must be >= 2: re-merging needs a second representative")
         for name in ("merged_per_voxel", "buffered_per_voxel", "window_frames", "max_voxels", "camera_frames",
-                     "chunk_size"):
+                     "chunk_size", "store_budget_bytes", "retrieval_voxels"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.anchor_frames < 0 or self.retrieval_frames < 0 or self.retrieval_radius < 0:
             raise ValueError("anchor_frames, retrieval_frames and retrieval_radius must be >= 0")
+
+    def voxel_slots(self, layers: int, heads: int, head_dim: int, dtype) -> int:
+        """V: voxel pages (G + E entries in every layer and head) that `store_budget_bytes` buys, capped by
+        `max_voxels`."""
+        return min(self.max_voxels, pages_for_budget(self.store_budget_bytes, layers, heads, self.merged_per_voxel,
+                                                     self.buffered_per_voxel, head_dim, dtype))
 
     def anchor_tokens(self, tokens_per_frame: int) -> int:
         """K: anchors kept per (layer, head); 0 when the anchor ablation is on."""
@@ -205,6 +214,8 @@ class CacheConfig:
             options["selection"] = as_enum(SelectionMode, options["selection"])
         if "weighting" in options:
             options["weighting"] = as_enum(MergeWeighting, options["weighting"])
+        if "when_full" in options:
+            options["when_full"] = as_enum(FullPolicy, options["when_full"])
         return cls(CachePolicy.STAC, stac_options=StacOptions(**options))
 
     @classmethod

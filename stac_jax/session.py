@@ -164,6 +164,7 @@ class Session:
         step_ms = (time.perf_counter() - start) * 1000.0
         self.traces += counter[0] - before
         stats = {k: (v.item() if np.ndim(v) == 0 else v) for k, v in out.stats.items()}
+        stats = {k: (v[0].item() if np.ndim(v) == 1 and len(v) == 1 else v) for k, v in stats.items()}  # [B=1]
         stats.update(self.policy.memory_stats(self._cache, stats))
         stats["step_ms"] = step_ms
         stats["frames_in_step"] = t

@@ -90,9 +90,9 @@ class FramePolicy:
         return {"kv_bytes": int(stats["cached_tokens"]) * per_token,
                 "kv_bytes_allocated": int(cache.agg.k.shape[2]) * per_token}
 
-    def update(self, cache: StreamCache, out, frame_idx, shape: StreamShape) -> tuple[StreamCache, dict]:
+    def update(self, cache: StreamCache, out, frame_idx, frame_valid, shape: StreamShape) -> tuple[StreamCache, dict]:
         p = self.m.tokens_per_frame(shape.height, shape.width)
-        slots = fr.frame_slot(frame_idx, self.window)
+        slots = fr.frame_slot(frame_idx[0], self.window)
         agg = fr.write_frames(cache.agg, out.agg_k, out.agg_v, slots, p)
         cam = fr.write_camera(cache.cam, out.cam_k, out.cam_v, slots, self.shared)
         cached = jnp.sum(jnp.isfinite(agg.bias[0, 0, 0])).astype(jnp.int32)  # tokens cached per (layer, head)
@@ -117,13 +117,15 @@ def make_step(model_cfg: ModelConfig, policy, shape: StreamShape, dtype, camera_
         if on_trace is not None:
             on_trace()
         b, t = frames.shape[:2]
-        frame_idx = cache.frames_seen + jnp.arange(t, dtype=jnp.int32)  # [T]
-        is_first = jnp.broadcast_to(frame_idx == 0, (b, t))
+        frame_idx = jnp.broadcast_to(jnp.reshape(cache.frames_seen, (-1, 1)) + jnp.arange(t, dtype=jnp.int32),
+                                     (b, t))  # [B, T]
+        frame_valid = jnp.ones((b, t), jnp.bool_)
+        is_first = frame_idx == 0
         agg_ctx = GlobalContext(cache.agg.k, cache.agg.v, cache.agg.bias)
         cam_ctx = CameraContext(cache.cam.k, cache.cam.v, cache.cam.bias)
         out = model.apply({"params": params}, frames, is_first, agg_ctx, cam_ctx,
                           need_colsum=policy.needs_colsum, return_layers=return_layers)
-        new_cache, stats = policy.update(cache, out, frame_idx, shape)
+        new_cache, stats = policy.update(cache, out, frame_idx, frame_valid, shape)
         new_cache = new_cache._replace(frames_seen=cache.frames_seen + t)
         # same avals in and out (no weak types, no dtype drift), so the next call never retraces
         new_cache = jax.tree.map(lambda n, o: jax.lax.convert_element_type(n, o.dtype), new_cache, cache)

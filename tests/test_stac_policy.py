@@ -74,6 +74,13 @@ def make_out(policy_cache, frame0, t, step, rng, fixed_point=None, fixed_keys=Fa
                            cam_k=jnp.asarray(cam), cam_v=jnp.asarray(cam))
 
 
+def stream0(result):
+    """(cache, stats) of a B = 1 update -> (cache, stats of stream 0); every stat is a [B] array."""
+    cache, stats = result
+    assert all(v.shape == (1,) for v in stats.values()), {k: v.shape for k, v in stats.items()}
+    return cache, {k: v[0] for k, v in stats.items()}
+
+
 class TemporalReference:
     """Plain bookkeeping of reference + window + Top-K anchors, per (layer, head), by token id."""
 
@@ -125,7 +132,7 @@ def test_temporal_cache_matches_reference_without_spatial_cache(chunk):
     cache = policy.init(shape)
     s, k = 4, int(round(1.6 * P))
     ref = TemporalReference(s, k, 0.9)
-    update = jax.jit(lambda c, o, fi: policy.update(c, o, fi, shape))
+    update = jax.jit(lambda c, o, fi: stream0(policy.update(c, o, fi[None], jnp.ones((1,) + fi.shape, bool), shape)))
     rng = np.random.default_rng(0)
     for step, frame0 in enumerate(range(0, 24, chunk)):
         out = make_out(cache, frame0, chunk, step, rng)
@@ -156,7 +163,7 @@ def test_evicted_tokens_are_conserved_in_the_voxel_store():
     policy = StacPolicy(CFG, stac_jax.CacheConfig.stac(**opts), CameraCacheMode.PER_ITERATION, jnp.float32)
     shape = StreamShape(1, 2, HH, WW)
     cache = policy.init(shape)
-    update = jax.jit(lambda c, o, fi: policy.update(c, o, fi, shape))
+    update = jax.jit(lambda c, o, fi: stream0(policy.update(c, o, fi[None], jnp.ones((1,) + fi.shape, bool), shape)))
     rng = np.random.default_rng(1)
     k = int(round(0.4 * P))
     evicted_patch_tokens = np.zeros((L, H))
@@ -202,7 +209,7 @@ def _run_policy(opts, steps, chunk, **make_kw):
     policy = StacPolicy(CFG, stac_jax.CacheConfig.stac(**opts), CameraCacheMode.PER_ITERATION, jnp.float32)
     shape = StreamShape(1, chunk, HH, WW)
     cache = policy.init(shape)
-    update = jax.jit(lambda c, o, fi: policy.update(c, o, fi, shape))
+    update = jax.jit(lambda c, o, fi: stream0(policy.update(c, o, fi[None], jnp.ones((1,) + fi.shape, bool), shape)))
     rng = np.random.default_rng(3)
     history = []
     for step in range(steps):

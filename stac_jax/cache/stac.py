@@ -18,10 +18,12 @@ One update, batched over all layers (vmapped over the batch), after the chunk's 
 """
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from stac_jax.cache import frames as fr
 from stac_jax.cache import retrieval, temporal, voxel
@@ -35,9 +37,30 @@ class StacState(NamedTuple):
 
     scores: jnp.ndarray  # [B, L, H, Ct] decayed importance of the temporal slots (Ct = P + s*P + K)
     win_slot: jnp.ndarray  # [B, s*P] voxel slot of each window token (-1: none)
+    win_code: jnp.ndarray  # [B, s*P] its voxel's code (a slot is only used while it still holds that code)
     anc_slot: jnp.ndarray  # [B, L, H, K] voxel slot of each anchor (-1: none)
+    anc_code: jnp.ndarray  # [B, L, H, K] its voxel's code
     store: voxel.VoxelStore | None  # leading B on every leaf; None without the spatial cache
     rng: jnp.ndarray  # [B, 2] PRNG keys (random selection ablation)
+
+
+class _Temporal(NamedTuple):
+    """Result of the per-stream temporal update (one stream: no B axis)."""
+
+    kc: jnp.ndarray  # [L, C, H, D] with the chunk and the new anchors written
+    vc: jnp.ndarray
+    scores: jnp.ndarray  # [L, H, Ct]
+    valid: jnp.ndarray  # [L, H, Ct] temporal slots in use
+    win_slot: jnp.ndarray
+    win_code: jnp.ndarray
+    anc_slot: jnp.ndarray
+    anc_code: jnp.ndarray
+    rng: jnp.ndarray
+    ev_k: jnp.ndarray  # [L, H, Nev, D] evicted tokens (Nev = K + N), valid ones first in arrival order
+    ev_v: jnp.ndarray
+    ev_score: jnp.ndarray  # [L, H, Nev]
+    ev_slot: jnp.ndarray  # [L, H, Nev] voxel slot (-1: none or not evicted)
+    ev_code: jnp.ndarray  # [L, H, Nev]
 
 
 def patch_points(points, conf, patch: int):
@@ -82,6 +105,10 @@ class StacPolicy:
         return None
 
     # -- state -------------------------------------------------------------------------------------------------
+    def voxel_slots(self) -> int:
+        m = self.m
+        return self.o.voxel_slots(m.depth, m.num_heads, m.head_dim, self.dtype)
+
     def init(self, shape) -> "StreamCache":
         from stac_jax.step import StreamCache
 
@@ -96,145 +123,215 @@ class StacPolicy:
                                    2 * m.embed_dim // m.cam_heads)
         store = None
         if o.use_spatial:
-            one = voxel.init_voxel_store(m.depth, m.num_heads, o.max_voxels, o.merged_per_voxel,
-                                         o.buffered_per_voxel, m.head_dim, self.dtype)
-            store = jax.tree.map(lambda x: jnp.broadcast_to(x, (b,) + x.shape), one)
+            store = voxel.init_voxel_store(m.depth, m.num_heads, self.voxel_slots(), o.merged_per_voxel,
+                                           o.buffered_per_voxel, m.head_dim, self.dtype, batch=b)
+        none = lambda shp: jnp.full(shp, -1, jnp.int32)  # noqa: E731
         extra = StacState(
             scores=jnp.zeros((b, m.depth, m.num_heads, ct), jnp.float32),
-            win_slot=jnp.full((b, s * p), -1, jnp.int32),
-            anc_slot=jnp.full((b, m.depth, m.num_heads, k), -1, jnp.int32),
+            win_slot=none((b, s * p)), win_code=none((b, s * p)),
+            anc_slot=none((b, m.depth, m.num_heads, k)), anc_code=none((b, m.depth, m.num_heads, k)),
             store=store,
             rng=jax.random.split(jax.random.PRNGKey(o.seed), b),
         )
-        return StreamCache(agg, cam, jnp.zeros((), jnp.int32), extra)
+        return StreamCache(agg, cam, jnp.zeros((b,), jnp.int32), extra)
 
     # -- update ------------------------------------------------------------------------------------------------
-    def update(self, cache, out, frame_idx, shape):
-        p, s, k, r = self.sizes(shape.height, shape.width)
+    def update(self, cache, out, frame_idx, frame_valid, shape):
+        """One STAC update after the forward pass of a chunk, for B streams at once.
+
+        frame_idx [B, T] int32, frame_valid [B, T] bool (False: padding / finished stream; such frames change
+        nothing). Returns (cache, stats): every stat a [B] array computed here (no host sync)."""
+        o = self.o
+        p, s, k_anc, r = self.sizes(shape.height, shape.width)
+        b, t = frame_idx.shape
+        n = t * p
+        ct = p + s * p + k_anc
+        lh = self.m.depth * self.m.num_heads
+        ext = cache.extra
+        stream_ok = jnp.any(frame_valid, axis=1)  # [B] streams with a valid frame in this chunk
+        now = jnp.max(jnp.where(frame_valid, frame_idx, -1), axis=1)  # [B] last valid frame (LRU clock)
         pts, conf = jax.vmap(lambda a, c: patch_points(a, c, self.m.patch_size))(out.world_points,
                                                                                  out.world_points_conf)
-        one = jax.vmap(self._update_one, in_axes=(1, 1, 1, 0, 1, 1, 1, 0, 0, None),
-                       out_axes=(1, 1, 1, 0, 0))
-        ext = cache.extra
-        agg_k, agg_v, agg_bias, ext, stats = one(cache.agg.k, cache.agg.v, cache.agg.bias, ext, out.agg_k,
-                                                 out.agg_v, out.agg_colsum, pts, conf, frame_idx)
-        slots = fr.frame_slot(frame_idx, self.o.camera_frames)
-        cam = fr.write_camera(cache.cam, out.cam_k, out.cam_v, slots, self.shared)
-        stats = jax.tree.map(lambda x: x[0], stats)  # report batch element 0
-        return cache._replace(agg=fr.KVSlots(agg_k, agg_v, agg_bias), cam=cam, extra=ext), stats
+        # voxels of the chunk's valid tokens (special tokens and unconfident patches get none)
+        n_special = self.m.patch_start_idx
+        tok_xyz = jnp.concatenate([jnp.zeros((b, t, n_special, 3), pts.dtype), pts], axis=2).reshape(b, n, 3)
+        tok_ok = jnp.concatenate([jnp.zeros((b, t, n_special), bool), conf > o.conf_threshold], axis=2)
+        tok_ok = (tok_ok & frame_valid[:, :, None]).reshape(b, n)
+        store = ext.store
+        tok_slot = tok_code = jnp.full((b, n), -1, jnp.int32)
+        if store is not None:
+            ijk, tok_code, has = jax.vmap(voxel._voxelize, in_axes=(0, 0, None))(
+                tok_xyz, tok_ok, jnp.float32(o.voxel_size))
+            store, tok_slot = voxel.assign_slots(store, tok_code, has, valid=tok_ok, now=now, when_full=o.when_full)
+            tok_code = jnp.where(tok_slot >= 0, tok_code, -1)
 
-    def _update_one(self, kc, vc, bias, ext: StacState, k_new, v_new, colsum, pts, conf, frame_idx):
-        """One stream. kc/vc [L, C, H, D], bias [L, H, C], k_new/v_new [L, N, H, D], colsum [L, H, C + N],
-        pts [T, h*w, 3], conf [T, h*w], frame_idx [T]."""
+        tmp = jax.vmap(self._temporal_one, in_axes=(1, 1, 1, 0, 1, 1, 1, 0, 0, 0, 0, 0),
+                       out_axes=_Temporal(1, 1, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0))(
+            cache.agg.k, cache.agg.v, cache.agg.bias, ext, out.agg_k, out.agg_v, out.agg_colsum,
+            frame_idx, frame_valid, stream_ok, tok_slot, tok_code)
+        kc, vc = tmp.kc, tmp.vc  # [L, B, C, H, D]
+        new_bias = jnp.where(tmp.valid, jnp.float32(0.0), jnp.float32(NEG_INF))  # [B, L, H, Ct]
+        per_lh = lambda x: jnp.sum(x, axis=tuple(range(1, x.ndim)), dtype=jnp.int32) // lh  # noqa: E731
+        stats = {"anchors": per_lh(tmp.valid[..., p + s * p:ct]), "evicted_tokens": per_lh(jnp.isfinite(tmp.ev_score))}
+        if store is not None:
+            store, retrieved, n_ret, overflow = self._spatial(store, tmp, ijk, has, stream_ok, now, r)
+            rk, rv, rbias = retrieved
+            old = lambda x: x[:, :, ct:]  # noqa: E731
+            keep = stream_ok[None, :, None, None, None]
+            kc = kc.at[:, :, ct:].set(jnp.where(keep, jnp.moveaxis(rk, 3, 2).swapaxes(0, 1), old(kc)))
+            vc = vc.at[:, :, ct:].set(jnp.where(keep, jnp.moveaxis(rv, 3, 2).swapaxes(0, 1), old(vc)))
+            rbias = jnp.where(stream_ok[:, None, None, None], rbias,
+                              jnp.swapaxes(cache.agg.bias[..., ct:], 0, 1))  # [B, L, H, R]
+            new_bias = jnp.concatenate([new_bias, rbias], axis=-1)
+            stats.update(retrieved_tokens=n_ret // lh, active_voxels=voxel.active_voxels(store),
+                         merged_entries=store.n_g, buffered_entries=store.n_e, dropped_tokens=store.dropped,
+                         evicted_voxels=store.evicted, retrieval_overflow=overflow)
+        stats["cached_temporal"] = per_lh(tmp.valid)
+        slots = jnp.where(frame_valid, fr.frame_slot(frame_idx, o.camera_frames), cache.cam.bias.shape[-1])
+        cam = self._write_camera(cache.cam, out.cam_k, out.cam_v, slots)
+        ext = StacState(tmp.scores, tmp.win_slot, tmp.win_code, tmp.anc_slot, tmp.anc_code, store, tmp.rng)
+        agg = fr.KVSlots(kc, vc, jnp.swapaxes(new_bias, 0, 1))
+        return cache._replace(agg=agg, cam=cam, extra=ext), stats
+
+    def _spatial(self, store, tmp: _Temporal, ijk, has, stream_ok, now, r):
+        """Merge the evicted tokens into their voxels, then retrieve around the chunk's points (batched)."""
         o = self.o
-        p = self.m.patch_start_idx + pts.shape[1]  # tokens per frame
+        b = store.codes.shape[0]
+        bi = jnp.arange(b)[:, None, None, None]
+        # a token's voxel may have been evicted (and its slot reused) while the token sat in the cache
+        held = store.slot_code[bi, jnp.clip(tmp.ev_slot, 0, None)]  # [B, L, H, Nev]
+        ev_slot = jnp.where((tmp.ev_slot >= 0) & (held == tmp.ev_code), tmp.ev_slot, -1)
+        lost = jnp.sum((tmp.ev_slot >= 0) & (ev_slot < 0), axis=(1, 2, 3), dtype=jnp.int32)
+        store = store._replace(dropped=store.dropped + lost // (ev_slot.shape[1] * ev_slot.shape[2]))
+        store = voxel.merge_tokens(store, ev_slot, tmp.ev_k, tmp.ev_v, tmp.ev_score, lam=o.merge_threshold,
+                                   weighting=o.weighting)
+        n_query = ijk.shape[1] * len(retrieval.ball_offsets(o.retrieval_radius))
+        s_max = min(o.retrieval_voxels, store.codes.shape[1], n_query)
+        slots, slots_ok, overflow = retrieval.neighbor_slots(store, ijk, has, o.retrieval_radius, s_max)
+        store = voxel.touch(store, slots, slots_ok, now)
+        rk, rv, rbias, rok, n_ret = retrieval.retrieve_slots(store, slots, slots_ok, r, count_bias=o.count_bias)
+        rbias = jnp.where(rok, rbias, NEG_INF)
+        return store, (rk, rv, rbias), n_ret, overflow
+
+    def _write_camera(self, cam, k_new, v_new, slots):
+        """Per-stream camera-cache write; slots [B, T] (out of range for invalid frames: dropped)."""
+        def one(k, v, bias, kn, vn, sl):  # one stream, the B axis restored as size 1
+            c = fr.write_camera(fr.CameraSlots(k[:, :, None], v[:, :, None], bias[:, None]), kn[:, :, None],
+                                vn[:, :, None], sl, self.shared)
+            return c.k[:, :, 0], c.v[:, :, 0], c.bias[:, 0]
+
+        k, v, bias = jax.vmap(one, in_axes=(2, 2, 1, 2, 2, 0), out_axes=(2, 2, 1))(cam.k, cam.v, cam.bias, k_new,
+                                                                                  v_new, slots)
+        return fr.CameraSlots(k, v, bias)
+
+    def _temporal_one(self, kc, vc, bias, ext: StacState, k_new, v_new, colsum, frame_idx, frame_valid, ok,
+                      tok_slot, tok_code) -> _Temporal:
+        """One stream: scores, window ring, anchors, eviction. kc/vc [L, C, H, D], bias [L, H, C],
+        k_new/v_new [L, N, H, D], colsum [L, H, C + N], frame_idx/frame_valid [T], ok [] (a valid frame),
+        tok_slot/tok_code [N]. Invalid frames write nothing and displace nothing."""
+        o = self.o
+        p = tok_slot.shape[0] // frame_idx.shape[0]  # tokens per frame
         s = o.window_frames
         ct = ext.scores.shape[-1]
+        c = kc.shape[1]
         k_anc = ext.anc_slot.shape[-1]
-        n_special = self.m.patch_start_idx
         t = frame_idx.shape[0]
         n = t * p
-        kc = jnp.swapaxes(kc, 1, 2)  # [L, H, C, D]
-        vc = jnp.swapaxes(vc, 1, 2)
-        k_new = jnp.swapaxes(k_new, 1, 2).astype(kc.dtype)  # [L, H, N, D]
-        v_new = jnp.swapaxes(v_new, 1, 2).astype(vc.dtype)
         valid = jnp.isfinite(bias[..., :ct])  # [L, H, Ct] temporal slots in use
 
-        # 1. scores
-        scores = jnp.where(valid, temporal.decay_scores(ext.scores, colsum[..., :ct], o.gamma), 0.0)
+        # 1. scores (a chunk without a valid frame changes nothing)
+        scores = jnp.where(ok, jnp.where(valid, temporal.decay_scores(ext.scores, colsum[..., :ct], o.gamma), 0.0),
+                           ext.scores)
         s_new = colsum[..., -n:]  # [L, H, N]
 
-        # 2. voxels of the chunk's tokens (special tokens and unconfident patches get none)
-        tok_xyz = jnp.concatenate([jnp.zeros((t, n_special, 3), pts.dtype), pts], axis=1).reshape(n, 3)
-        tok_ok = jnp.concatenate([jnp.zeros((t, n_special), bool), conf > o.conf_threshold], axis=1).reshape(n)
-        store = ext.store
-        tok_slot = jnp.full((n,), -1, jnp.int32)
-        if store is not None:
-            ijk, code, has = voxel.voxelize(tok_xyz, tok_ok, o.voxel_size)
-            store, tok_slot = voxel.assign_slots(store, code, has, valid=tok_ok)
-
-        # 3. window: destination of each chunk token, and the token it displaces
+        # 2. window: destination of each valid chunk token, and the token it displaces
         f = jnp.repeat(frame_idx, p)  # [N] frame of each token
+        fv = jnp.repeat(frame_valid, p)  # [N]
         tok = jnp.tile(jnp.arange(p, dtype=jnp.int32), t)
         win_pos = ((f - 1) % s) * p + tok  # position inside the window region
         is_ref = f == 0
-        dest = jnp.where(is_ref, tok, p + win_pos)  # [N] slot index in the cache
+        dest = jnp.where(fv, jnp.where(is_ref, tok, p + win_pos), c)  # [N] cache slot (c: dropped)
         leave = p + win_pos  # displaced window slot (unused for the reference frame)
-        leave_ok = valid[..., leave] & ~is_ref  # [L, H, N]
+        leave_ok = valid[..., leave] & ~is_ref & fv  # [L, H, N]
         leave_slot = jnp.broadcast_to(ext.win_slot[win_pos], leave_ok.shape)
+        leave_code = jnp.broadcast_to(ext.win_code[win_pos], leave_ok.shape)
 
-        # 4. anchors among (old anchors ∪ leaving tokens)
+        # 3. anchors among (old anchors ∪ leaving tokens), per (layer, head): [L, H, K + N, ...]
         a0 = p + s * p
-        cand_k = jnp.concatenate([kc[:, :, a0:ct], kc[:, :, leave]], axis=2)  # [L, H, K + N, D]
-        cand_v = jnp.concatenate([vc[:, :, a0:ct], vc[:, :, leave]], axis=2)
+        per_head = lambda x: jnp.swapaxes(x, 1, 2)  # [L, M, H, D] -> [L, H, M, D]  # noqa: E731
+        cand_k = jnp.concatenate([per_head(kc[:, a0:ct]), per_head(kc[:, leave])], axis=2)
+        cand_v = jnp.concatenate([per_head(vc[:, a0:ct]), per_head(vc[:, leave])], axis=2)
         cand_s = jnp.concatenate([scores[..., a0:ct], scores[..., leave]], axis=-1)
         cand_ok = jnp.concatenate([valid[..., a0:ct], leave_ok], axis=-1)
         cand_slot = jnp.concatenate([ext.anc_slot, leave_slot], axis=-1)
+        cand_code = jnp.concatenate([ext.anc_code, leave_code], axis=-1)
         rng, sub = jax.random.split(ext.rng)
+        m_all = cand_s.shape[-1]
         if k_anc > 0:
             keep, keep_ok, ev, ev_ok = temporal.select_anchors(cand_s, cand_ok, k_anc, mode=o.selection, rng=sub)
+            same = jnp.broadcast_to(jnp.arange(k_anc, dtype=jnp.int32), keep.shape)  # no valid frame: keep as is
+            keep = jnp.where(ok, keep, same)
+            keep_ok = jnp.where(ok, keep_ok, valid[..., a0:ct])
         else:
-            ev = jnp.broadcast_to(jnp.arange(cand_s.shape[-1], dtype=jnp.int32), cand_s.shape)
+            ev = jnp.broadcast_to(jnp.arange(m_all, dtype=jnp.int32), cand_s.shape)
             ev_ok = cand_ok
+        ev_ok = ev_ok & ok
         take = lambda x, i: jnp.take_along_axis(x, i, axis=2)  # noqa: E731
         take4 = lambda x, i: jnp.take_along_axis(x, i[..., None], axis=2)  # noqa: E731
-
-        # 5. merge the evicted tokens into their voxels
-        if store is not None:
-            ev_slot = jnp.where(ev_ok, take(cand_slot, ev), -1)
-            store = voxel.merge_tokens(store, ev_slot, take4(cand_k, ev), take4(cand_v, ev), take(cand_s, ev),
-                                       lam=o.merge_threshold, weighting=o.weighting)
+        ev_slot = jnp.where(ev_ok, take(cand_slot, ev), -1)
+        ev_code = jnp.where(ev_ok, take(cand_code, ev), -1)
+        ev_score = jnp.where(ev_ok, take(cand_s, ev), -jnp.inf)
 
         # write: the chunk into the reference/window slots, the new anchors
-        kc = kc.at[:, :, dest].set(k_new)
-        vc = vc.at[:, :, dest].set(v_new)
-        scores = scores.at[..., dest].set(s_new)
-        valid = valid.at[..., dest].set(True)
-        win_slot = ext.win_slot.at[jnp.where(is_ref, s * p, win_pos)].set(tok_slot, mode="drop")
-        anc_slot = ext.anc_slot
+        kc = kc.at[:, dest].set(k_new.astype(kc.dtype), mode="drop")
+        vc = vc.at[:, dest].set(v_new.astype(vc.dtype), mode="drop")
+        scores = scores.at[..., dest].set(s_new, mode="drop")
+        valid = valid.at[..., dest].set(True, mode="drop")
+        win_dst = jnp.where(is_ref | ~fv, s * p, win_pos)
+        win_slot = ext.win_slot.at[win_dst].set(tok_slot, mode="drop")
+        win_code = ext.win_code.at[win_dst].set(tok_code, mode="drop")
+        anc_slot, anc_code = ext.anc_slot, ext.anc_code
         if k_anc > 0:
-            kc = kc.at[:, :, a0:ct].set(take4(cand_k, keep))
-            vc = vc.at[:, :, a0:ct].set(take4(cand_v, keep))
+            kc = kc.at[:, a0:ct].set(per_head(take4(cand_k, keep)))
+            vc = vc.at[:, a0:ct].set(per_head(take4(cand_v, keep)))
             scores = scores.at[..., a0:ct].set(jnp.where(keep_ok, take(cand_s, keep), 0.0))
             valid = valid.at[..., a0:ct].set(keep_ok)
             anc_slot = jnp.where(keep_ok, take(cand_slot, keep), -1)
-        new_bias = jnp.where(valid, jnp.float32(0.0), jnp.float32(NEG_INF))
-
-        # 6. retrieval for the next step, around the chunk's confident points
-        stats = {"anchors": jnp.sum(valid[..., a0:ct]) // (valid.shape[0] * valid.shape[1]),
-                 "evicted_tokens": jnp.sum(ev_ok) // (valid.shape[0] * valid.shape[1])}
-        if store is not None:
-            r = kc.shape[2] - ct
-            sel = retrieval.neighbor_voxels(store, ijk, has, o.retrieval_radius)
-            rk, rv, rbias, rok, n_ret = retrieval.retrieve(store, sel, r, count_bias=o.count_bias)
-            kc = kc.at[:, :, ct:].set(rk.astype(kc.dtype))
-            vc = vc.at[:, :, ct:].set(rv.astype(vc.dtype))
-            new_bias = jnp.concatenate([new_bias, jnp.where(rok, rbias, NEG_INF)], axis=-1)
-            n_g, n_e = voxel.store_occupancy(store)
-            stats.update(retrieved_tokens=jnp.sum(rok) // (rok.shape[0] * rok.shape[1]),
-                         active_voxels=voxel.active_voxels(store), merged_entries=n_g, buffered_entries=n_e,
-                         dropped_tokens=store.dropped)
-        stats["cached_temporal"] = jnp.sum(valid) // (valid.shape[0] * valid.shape[1])
-        ext = StacState(scores, win_slot, anc_slot, store, rng)
-        return jnp.swapaxes(kc, 1, 2), jnp.swapaxes(vc, 1, 2), new_bias, ext, stats
+            anc_code = jnp.where(keep_ok, take(cand_code, keep), -1)
+        rng = jnp.where(ok, rng, ext.rng)
+        return _Temporal(kc, vc, scores, valid, win_slot, win_code, anc_slot, anc_code, rng,
+                         take4(cand_k, ev), take4(cand_v, ev), ev_score, ev_slot, ev_code)
 
     # -- memory ------------------------------------------------------------------------------------------------
+    def entry_bytes(self) -> int:
+        """K + V bytes of one voxel entry of one (layer, head) (static)."""
+        return self.m.head_dim * 2 * jnp.dtype(self.dtype).itemsize
+
     def memory_stats(self, cache, stats: dict) -> dict:
+        """Byte counts from the step's per-stream counts times static sizes (no device reads).
+
+        kv_bytes_runtime: K+V of every attended slot; voxel_bytes: K+V of the occupied voxel entries;
+        kv_bytes_total = runtime + voxel_bytes; device_bytes: every cache array allocated (shapes x dtypes)."""
         m = self.m
         item = jnp.dtype(self.dtype).itemsize
         per_token = m.depth * m.num_heads * m.head_dim * 2 * item  # K and V of one token in every layer/head
         runtime = int(cache.agg.k.shape[2]) * per_token
         out = {"kv_bytes_runtime": runtime}
         if cache.extra.store is not None:
-            entry = m.head_dim * 2 * item  # one voxel entry (K and V) of one (layer, head)
-            used = (int(stats["merged_entries"]) + int(stats["buffered_entries"])) * entry
-            store = jax.tree.map(lambda x: x[0], cache.extra.store)
+            used = (np.asarray(stats["merged_entries"]) + np.asarray(stats["buffered_entries"])) * self.entry_bytes()
             out["voxel_bytes"] = used
-            out["voxel_bytes_allocated"] = int(voxel.voxel_store_bytes(store))
+            b = int(cache.extra.store.n_used.shape[0])
+            out["voxel_bytes_allocated"] = voxel.voxel_store_bytes(cache.extra.store) // b  # per stream
         else:
             out["voxel_bytes"] = 0
             out["voxel_bytes_allocated"] = 0
         out["kv_bytes_total"] = runtime + out["voxel_bytes"]
         out["kv_bytes"] = out["kv_bytes_total"]
         out["kv_bytes_allocated"] = runtime + out["voxel_bytes_allocated"]
+        out["device_bytes"] = cache_device_bytes(cache)
         return out
+
+
+def cache_device_bytes(cache) -> int:
+    """Bytes of every array of a cache pytree, from shapes and dtypes (all streams)."""
+    return int(sum(math.prod(x.shape) * jnp.dtype(x.dtype).itemsize for x in jax.tree.leaves(cache)))
