@@ -280,3 +280,102 @@ def test_cache_must_be_a_cache_config(s3r_model):
     assert stac_jax.CacheConfig.parse("window:8") == stac_jax.CacheConfig.window(8)
     with pytest.raises(ValueError, match="unknown cache spec"):
         stac_jax.CacheConfig.parse("lru")
+
+
+class _CacheView(NamedTuple):
+    agg: object
+
+
+def _stream_view(cache, b):
+    """What `make_out` reads (agg k / bias) for stream b of a batched cache."""
+    agg = cache.agg
+    return _CacheView(type(agg)(agg.k[:, b:b + 1], agg.v[:, b:b + 1], agg.bias[:, b:b + 1]))
+
+
+def _cat_outs(outs):
+    axis = {"agg_k": 1, "agg_v": 1, "agg_colsum": 1, "world_points": 0, "world_points_conf": 0, "cam_k": 2,
+            "cam_v": 2}
+    return FakeOut(**{f: jnp.concatenate([getattr(o, f) for o in outs], axis=axis[f]) for f in FakeOut._fields})
+
+
+def _masked_tail(out, t_valid):
+    """A chunk whose frames >= t_valid are padding: their outputs are garbage (finite) and their column sums 0."""
+    n = t_valid * P
+    k = out.agg_k.at[:, :, n:].set(7.0)
+    colsum = out.agg_colsum.at[..., out.agg_colsum.shape[-1] - (out.agg_k.shape[2] - n):].set(0.0)
+    pts = out.world_points.at[:, t_valid:].set(0.3)
+    return out._replace(agg_k=k, agg_v=k, agg_colsum=colsum, world_points=pts)
+
+
+def _assert_same_cache(a, b, msg=""):
+    """Integer / bool leaves exactly; float leaves to 1e-5 (batched and single-stream programs are compiled for
+    different shapes, so XLA may fuse the float arithmetic differently)."""
+    for path, x, y in zip(jax.tree_util.tree_leaves_with_path(a), jax.tree.leaves(a), jax.tree.leaves(b)):
+        x, y, name = np.asarray(x), np.asarray(y), f"{msg} {jax.tree_util.keystr(path[0])}"
+        if np.issubdtype(x.dtype, np.floating):
+            np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6, err_msg=name)
+        else:
+            np.testing.assert_array_equal(x, y, err_msg=name)
+
+
+MASK_OPTS = dict(window_frames=4, anchor_frames=0.4, voxel_size=0.5, max_voxels=64, conf_threshold=2.0)
+
+
+def _policy(batch, chunk):
+    policy = StacPolicy(CFG, stac_jax.CacheConfig.stac(**MASK_OPTS), CameraCacheMode.PER_ITERATION, jnp.float32)
+    shape = StreamShape(batch, chunk, HH, WW)
+    return policy, shape, jax.jit(lambda c, o, fi, fv: policy.update(c, o, fi, fv, shape))
+
+
+def test_masked_frames_equal_a_shorter_chunk_and_batch_equals_single_streams():
+    """(1) A chunk of 4 whose last 2 frames are masked updates the cache exactly as a chunk of the 2 valid frames.
+    (2) B = 2 streams with different data in one update equal two B = 1 updates; a stream whose frames are all
+    masked (finished) is left exactly as it was, counters included."""
+    pol4, shape4, up4 = _policy(1, 4)
+    pol2, _, up2 = _policy(1, 2)
+    polb, shapeb, upb = _policy(2, 4)
+    one = lambda: jax.tree.map(lambda x: jnp.array(x, copy=True), pol4.init(shape4))  # noqa: E731
+    batch = jax.tree.map(lambda x: jnp.array(x, copy=True), polb.init(shapeb))
+    singles = [one(), one()]
+    singles = [c._replace(extra=c.extra._replace(rng=batch.extra.rng[b:b + 1])) for b, c in enumerate(singles)]
+    rngs = [np.random.default_rng(40), np.random.default_rng(41)]
+    all_valid = jnp.ones((1, 4), bool)
+    for step in range(3):  # warm: window full, evictions and merges happen
+        fi = jnp.arange(4 * step, 4 * step + 4, dtype=jnp.int32)[None]
+        outs = [make_out(_stream_view(batch, b), 4 * step, 4, step, rngs[b]) for b in range(2)]
+        batch, stats = upb(batch, _cat_outs(outs), jnp.concatenate([fi, fi]), jnp.ones((2, 4), bool))
+        for b in range(2):
+            singles[b], one_stats = up4(singles[b], outs[b], fi, all_valid)
+            for name in stats:
+                assert int(stats[name][b]) == int(one_stats[name][0]), (step, name)
+        for b in range(2):
+            _assert_same_cache(_split_stream(batch, b), singles[b], f"step {step} stream {b}")
+    assert int(stats["merged_entries"][0] + stats["buffered_entries"][0]) > 0 and int(stats["evicted_tokens"][0]) > 0
+    # (1) masked tail vs a shorter chunk
+    fi = jnp.arange(12, 16, dtype=jnp.int32)[None]
+    out = make_out(_stream_view(batch, 0), 12, 4, 3, np.random.default_rng(7))
+    short = FakeOut(agg_k=out.agg_k[:, :, :2 * P], agg_v=out.agg_v[:, :, :2 * P],
+                    agg_colsum=jnp.concatenate([out.agg_colsum[..., :out.agg_colsum.shape[-1] - 4 * P],
+                                                out.agg_colsum[..., out.agg_colsum.shape[-1] - 4 * P:][..., :2 * P]],
+                                               axis=-1),
+                    world_points=out.world_points[:, :2], world_points_conf=out.world_points_conf[:, :2],
+                    cam_k=out.cam_k[:, :, :, :2], cam_v=out.cam_v[:, :, :, :2])
+    masked, _ = up4(singles[0], _masked_tail(out, 2), fi, jnp.array([[True, True, False, False]]))
+    want, _ = up2(jax.tree.map(lambda x: jnp.array(x, copy=True), singles[0]), short, fi[:, :2],
+                  jnp.ones((1, 2), bool))
+    _assert_same_cache(masked, want, "masked tail")
+    # (2b) stream 1 finished (every frame masked): unchanged; stream 0 goes on
+    before = jax.tree.map(np.asarray, _split_stream(batch, 1))
+    outs = [make_out(_stream_view(batch, b), 12, 4, 3, rngs[b]) for b in range(2)]
+    batch, stats = upb(batch, _cat_outs(outs), jnp.concatenate([fi, fi]), jnp.array([[True] * 4, [False] * 4]))
+    _assert_same_cache(_split_stream(batch, 1), before, "finished stream")
+    single0, _ = up4(singles[0], outs[0], fi, all_valid)
+    _assert_same_cache(_split_stream(batch, 0), single0, "stream 0 beside a finished stream")
+
+
+def _split_stream(cache, b):
+    """Stream b of a batched STAC cache as a B = 1 cache (test helper: a host-side copy)."""
+    agg = type(cache.agg)(*(x[:, b:b + 1] for x in cache.agg))
+    cam = type(cache.cam)(cache.cam.k[:, :, b:b + 1], cache.cam.v[:, :, b:b + 1], cache.cam.bias[:, b:b + 1])
+    extra = jax.tree.map(lambda x: x[b:b + 1], cache.extra)
+    return cache._replace(agg=agg, cam=cam, frames_seen=cache.frames_seen[b:b + 1], extra=extra)

@@ -515,10 +515,9 @@ def _cosine(a: jax.Array, b: jax.Array) -> jax.Array:
 
 
 def _take(x: jax.Array, i: jax.Array) -> jax.Array:
-    """x [..., K, *rest], i [...] int -> x[..., i, *rest] (a one-hot select: cheap to compile)."""
-    K = x.shape[i.ndim]
-    hot = _at(i, K).reshape(i.shape + (K,) + (1,) * (x.ndim - i.ndim - 1))
-    return jnp.sum(jnp.where(hot, x, jnp.zeros((), x.dtype)), axis=i.ndim)
+    """x [..., K, *rest], i [...] int -> x[..., i, *rest] (a gather along the K axis)."""
+    idx = i.astype(jnp.int32).reshape(i.shape + (1,) * (x.ndim - i.ndim))
+    return jnp.take_along_axis(x, idx, axis=i.ndim).squeeze(i.ndim)
 
 
 def _first_argmax(x: jax.Array) -> jax.Array:
@@ -653,12 +652,12 @@ def _group_tokens(slot: jax.Array, V: int, n_groups: int):
 
 
 def _geometric_blocks(n_groups: int, cap: int) -> list[tuple[int, int]]:
-    """(offset, size) blocks 1, 1, 2, 4, ... up to `cap`, covering [0, min(n_groups, ...))."""
+    """(offset, size) blocks of sizes 1, 3, 12, 48, ... (each 3x what came before it), while <= `cap`."""
     blocks, lo, size = [], 0, 1
     while lo < n_groups and size <= cap:
         blocks.append((lo, min(size, n_groups - lo)))
         lo += size
-        size = size if lo == 1 else 2 * size
+        size = 3 * lo
     return blocks
 
 
@@ -702,8 +701,10 @@ def _merge_tokens_impl(store: VoxelStore, slot, k, v, score, lam, weighting: Mer
         fields = {name: x.at[dst].set(state[name].astype(x.dtype), mode="drop") for name, x in fields.items()}
         return fields, n_g + per_stream(state["g_valid"]), n_e + per_stream(state["e_valid"])
 
-    # Groups are sorted by size, so blocks of sizes 1, 1, 2, 4, ... cost at most ~3x the tokens merged
-    # (a block's trip count is its first group's size); past `group_block`, equal blocks in a while_loop.
+    # Groups are sorted by size (largest first) and a block's trip count is its first group's size, so with
+    # each block 3x the groups before it, a block costs at most 4x the tokens of the groups before it: the
+    # whole merge costs at most ~5x the tokens merged, whatever their spread over voxels. Past `group_block`,
+    # equal blocks in a while_loop.
     n_g, n_e = store.n_g, store.n_e
     blocks = _geometric_blocks(Ng, group_block)
     for lo, size in blocks:
@@ -773,11 +774,11 @@ def merge_tokens(
 
     Implementation: the batch is folded into the row axis (R = B*L*H rows). Tokens are sorted by
     (slot, index) per row and grouped by voxel; groups are ordered by size (largest first) and cut
-    into blocks of sizes 1, 1, 2, 4, ... up to `group_block`, then equal blocks. For each block
+    into blocks of sizes 1, 3, 12, 48, ... up to `group_block`, then equal blocks. For each block
     the groups' state is gathered ONCE, a `lax.while_loop` over the within-voxel rank r (trip
     count = the block's largest group) processes the r-th token of every group of the block on
     that small gathered block, and the state is scattered back ONCE (distinct voxels, so no
-    write conflicts). The sum over blocks of size x trip count is at most about 3x the number of
+    write conflicts). The sum over blocks of size x trip count is at most about 5x the number of
     tokens merged, so one voxel receiving every token costs about what spreading them does.
     Not donated: jit the caller with the store donated.
     """

@@ -1,0 +1,244 @@
+"""Time `StacPolicy.update` alone (jitted, cache donated) at the released size, with synthetic model outputs.
+
+    python bench/stac_update.py [--steps 20] [--chunk 4] [--dtype float32] [--budget-gb 0.5] [--scene room]
+                                [--collapse] [--capacity-x 4] [--forward] [--layers 24] [--size 392x518]
+
+Synthetic outputs (no model): random keys/values, uniform column sums, and world points of a pinhole camera
+(60° horizontal field of view) orbiting inside a 3×3×3 box room (radius 0.5, looking outward, one lap every
+`--lap` frames), so every patch lands on a wall. Scenes: `room` (the orbit), `collapse` (every point of every frame
+at one place: every evicted token of a chunk shares ONE voxel, issue 11's worst case) and `spread` (token i of a
+frame in voxel i mod min(V, P) of a fixed grid: the chunk's tokens spread over as many distinct voxels as the store
+holds). `--collapse` runs the room, collapse and spread scenes side by side in this one process.
+`--capacity-x K` also runs the room scene with K× the budget (capacity independence).
+`--forward` also times one forward pass of a chunk of a random model of the same size (`--layers` aggregator
+layers; random parameters from `jax.eval_shape` + a fast random init), after the update runs.
+
+Prints per-step update time, compile time, peak RSS, active voxels, evicted voxels and dropped tokens; writes
+bench/out/stac_update.json.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import platform
+import resource
+import sys
+import time
+from typing import NamedTuple
+
+import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+if "XLA_FLAGS" not in os.environ:  # the classic CPU runtime compiles loops much faster on JAX 0.10
+    os.environ["XLA_FLAGS"] = "--xla_cpu_use_thunk_runtime=false"
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+
+import stac_jax  # noqa: E402
+from stac_jax.cache.stac import StacPolicy, cache_device_bytes  # noqa: E402
+from stac_jax.config import CameraCacheMode, ModelConfig  # noqa: E402
+from stac_jax.step import StreamShape  # noqa: E402
+
+ROOM_HALF = 1.5  # the room is [-1.5, 1.5]^3
+
+
+class SynthOut(NamedTuple):
+    """The ModelOut fields `StacPolicy.update` reads."""
+
+    agg_k: jax.Array  # [L, B, N, H, D]
+    agg_v: jax.Array
+    agg_colsum: jax.Array  # [L, B, H, C + N]
+    world_points: jax.Array  # [B, T, H, W, 3]
+    world_points_conf: jax.Array  # [B, T, H, W]
+    cam_k: jax.Array  # [It, Lc, B, T, Hc, Dc]
+    cam_v: jax.Array
+
+
+def room_points(frame: int, height: int, width: int, lap: int) -> np.ndarray:
+    """[H, W, 3] world points of a camera orbiting the room's centre, looking outward."""
+    yaw = 2 * np.pi * frame / lap
+    cam = np.array([0.5 * np.cos(yaw), 0.0, 0.5 * np.sin(yaw)])
+    f = 0.5 * width / np.tan(np.radians(30.0))
+    u, v = np.meshgrid(np.arange(width) + 0.5 - width / 2, np.arange(height) + 0.5 - height / 2)
+    d = np.stack([u / f, v / f, np.ones_like(u)], axis=-1)  # camera frame, z forward
+    fwd = np.array([np.cos(yaw), 0.0, np.sin(yaw)])
+    right = np.array([-np.sin(yaw), 0.0, np.cos(yaw)])
+    d = d[..., 0:1] * right + d[..., 1:2] * np.array([0.0, 1.0, 0.0]) + d[..., 2:3] * fwd
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(d > 0, (ROOM_HALF - cam) / d, np.where(d < 0, (-ROOM_HALF - cam) / d, np.inf))
+    return (cam + t.min(axis=-1, keepdims=True) * d).astype(np.float32)
+
+
+def scene_points(scene: str, frame: int, height: int, width: int, lap: int, voxel: float, n_spread: int):
+    if scene == "room":
+        return room_points(frame, height, width, lap)
+    if scene == "collapse":
+        return np.broadcast_to(np.float32([0.01, 0.02, 0.03]), (height, width, 3)).copy()
+    # spread: patch (i, j) -> grid voxel (p mod n_spread), the same for every pixel of the patch
+    ph, pw = height // 14, width // 14
+    idx = (np.arange(ph * pw) % n_spread).reshape(ph, pw)
+    grid = np.stack([idx % 64, (idx // 64) % 64, idx // 4096], axis=-1) * voxel + voxel / 2
+    pts = np.repeat(np.repeat(grid, 14, axis=0), 14, axis=1)
+    out = np.zeros((height, width, 3), np.float32)
+    out[: ph * 14, : pw * 14] = pts
+    return out
+
+
+def synth_out(cfg: ModelConfig, cache, frame0, t, height, width, scene, lap, voxel, n_spread, dtype, key):
+    L, H, D = cfg.depth, cfg.num_heads, cfg.head_dim
+    n = t * cfg.tokens_per_frame(height, width)
+    c = cache.agg.k.shape[2]
+    kk, kv = jax.random.split(key)
+    k = jax.random.normal(kk, (L, 1, n, H, D), dtype)
+    v = jax.random.normal(kv, (L, 1, n, H, D), dtype)
+    colsum = jnp.full((L, 1, H, c + n), 1.0 / 64, jnp.float32)  # uniform attention mass
+    pts = np.stack([scene_points(scene, frame0 + i, height, width, lap, voxel, n_spread) for i in range(t)])[None]
+    conf = jnp.full((1, t, height, width), 5.0, jnp.float32)
+    hc, dc = cfg.cam_heads, 2 * cfg.embed_dim // cfg.cam_heads
+    cam = jnp.zeros((cfg.cam_iterations, cfg.cam_trunk_depth, 1, t, hc, dc), dtype)
+    return SynthOut(k, v, colsum, jnp.asarray(pts), conf, cam, cam)
+
+
+def peak_rss_gb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+
+
+def run_scene(cfg, args, scene: str, budget_bytes: int) -> dict:
+    dtype = jnp.dtype(args.dtype)
+    opts = stac_jax.CacheConfig.stac(store_budget_bytes=int(budget_bytes), max_voxels=1 << 20)
+    policy = StacPolicy(cfg, opts, CameraCacheMode.PER_ITERATION, dtype)
+    shape = StreamShape(1, args.chunk, args.height, args.width)
+    cache = jax.tree.map(lambda x: jnp.array(x, copy=True), policy.init(shape))
+    V = policy.voxel_slots()
+    n_spread = min(V, cfg.tokens_per_frame(args.height, args.width))
+
+    def update(c, o, fi):
+        return policy.update(c, o, fi, jnp.ones(fi.shape, bool), shape)
+
+    step = jax.jit(update, donate_argnums=(0,))
+    key = jax.random.PRNGKey(0)
+    rows = []
+    compile_s = None
+    for i in range(args.steps):
+        frame0 = i * args.chunk
+        key, sub = jax.random.split(key)
+        out = synth_out(cfg, cache, frame0, args.chunk, args.height, args.width, scene, args.lap, opts.stac_options.voxel_size,
+                        n_spread, dtype, sub)
+        jax.block_until_ready(out)
+        fi = jnp.arange(frame0, frame0 + args.chunk, dtype=jnp.int32)[None]
+        if i == 0:
+            t0 = time.perf_counter()
+            step = step.lower(cache, out, fi).compile()
+            compile_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        cache, stats = step(cache, out, fi)
+        stats = jax.tree.map(lambda x: int(np.asarray(x)[0]), stats)
+        dt = time.perf_counter() - t0
+        mem = policy.memory_stats(cache, stats)
+        rows.append(dict(step=i, frames=[frame0, frame0 + args.chunk - 1], update_s=dt, **stats,
+                         kv_bytes_total=int(np.asarray(mem["kv_bytes_total"])), rss_gb=peak_rss_gb()))
+        print(f"  {scene:8s} step {i:3d} update {dt:8.3f} s  voxels {stats['active_voxels']:6d}  evicted "
+              f"{stats['evicted_voxels']:7d}  dropped {stats['dropped_tokens']:7d}  rss {peak_rss_gb():5.2f} GB",
+              flush=True)
+    times = [r["update_s"] for r in rows[2:]] or [r["update_s"] for r in rows]
+    res = dict(scene=scene, budget_bytes=int(budget_bytes), voxel_slots=V, compile_s=compile_s,
+               median_update_s=float(np.median(times)), steps=rows, device_bytes=cache_device_bytes(cache),
+               store_bytes=int(sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(cache.extra.store))))
+    del cache
+    return res
+
+
+def time_forward(cfg: ModelConfig, args) -> dict:
+    """One forward pass of a chunk of a random released-size model against a STAC cache of the same size."""
+    from stac_jax.model.aggregator import GlobalContext
+    from stac_jax.model.camera_head import CameraContext
+    from stac_jax.model.vggt import CausalVGGT
+
+    dtype = jnp.dtype(args.dtype)
+    policy = StacPolicy(cfg, stac_jax.CacheConfig.stac(store_budget_bytes=1), CameraCacheMode.PER_ITERATION,
+                        dtype)
+    cache = policy.init(StreamShape(1, args.chunk, args.height, args.width))
+    model = CausalVGGT(cfg, dtype)
+    images = jnp.zeros((1, args.chunk, args.height, args.width, 3), jnp.float32)
+    is_first = jnp.zeros((1, args.chunk), bool)
+    agg = GlobalContext(cache.agg.k, cache.agg.v, jnp.zeros_like(cache.agg.bias))  # a full cache
+    cam = CameraContext(cache.cam.k, cache.cam.v, cache.cam.bias)
+    shapes = jax.eval_shape(lambda: model.init(jax.random.PRNGKey(0), images, is_first, agg, cam, need_colsum=True))
+    leaves, tree = jax.tree.flatten(shapes)
+    params = jax.tree.unflatten(tree, [0.02 * jax.random.normal(jax.random.PRNGKey(i), x.shape, x.dtype)
+                                       for i, x in enumerate(leaves)])
+    fwd = jax.jit(lambda p, im: model.apply(p, im, is_first, agg, cam, need_colsum=True))
+    t0 = time.perf_counter()
+    fwd = fwd.lower(params, images).compile()
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    jax.block_until_ready(fwd(params, images))
+    return dict(forward_s=time.perf_counter() - t0, forward_compile_s=compile_s, rss_gb=peak_rss_gb())
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--steps", type=int, default=20)
+    ap.add_argument("--chunk", type=int, default=4)
+    ap.add_argument("--dtype", choices=["float32", "bfloat16"], default="float32")
+    ap.add_argument("--budget-gb", type=float, default=0.5, help="voxel store budget (StacOptions.store_budget_bytes)")
+    ap.add_argument("--scene", choices=["room", "collapse", "spread"], default="room")
+    ap.add_argument("--collapse", action="store_true", help="run room, collapse and spread side by side")
+    ap.add_argument("--capacity-x", type=float, default=0.0, help="also run the room with this many times the budget")
+    ap.add_argument("--forward", action="store_true", help="also time one forward pass of a random model")
+    ap.add_argument("--layers", type=int, default=24, help="aggregator depth L (released: 24)")
+    ap.add_argument("--size", default="392x518", help="frame HxW (released: 392x518)")
+    ap.add_argument("--lap", type=int, default=300, help="frames per orbit of the room")
+    ap.add_argument("--out", default=os.path.join(ROOT, "bench", "out", "stac_update.json"))
+    args = ap.parse_args()
+    args.height, args.width = (int(x) for x in args.size.split("x"))
+    cfg = dataclasses.replace(ModelConfig.released(), depth=args.layers,
+                              dpt_layers=tuple(min(i, args.layers - 1) for i in ModelConfig.released().dpt_layers))
+    print(f"L={cfg.depth} H={cfg.num_heads} D={cfg.head_dim} {args.height}x{args.width} "
+          f"P={cfg.tokens_per_frame(args.height, args.width)} chunk {args.chunk} {args.dtype}, "
+          f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, jax {jax.__version__}")
+    budget = args.budget_gb * 1e9
+    runs = []
+    scenes = ["room", "collapse", "spread"] if args.collapse else [args.scene]
+    for scene in scenes:
+        runs.append(run_scene(cfg, args, scene, budget))
+    if args.capacity_x:
+        runs.append(run_scene(cfg, args, "room", budget * args.capacity_x))
+    result = dict(config=dict(L=cfg.depth, H=cfg.num_heads, D=cfg.head_dim, height=args.height, width=args.width,
+                              chunk=args.chunk, dtype=args.dtype, steps=args.steps),
+                  runs=runs, machine=dict(cpus=os.cpu_count(), platform=platform.platform(), jax=jax.__version__,
+                                          shared=True))
+    if args.forward:
+        result["forward"] = time_forward(cfg, args)
+    print("\nscene     budget GB  V      compile s  median update s (steps 2+)  store GB  peak RSS GB")
+    for r in runs:
+        print(f"{r['scene']:9s} {r['budget_bytes'] / 1e9:8.2f} {r['voxel_slots']:6d} {r['compile_s']:9.1f} "
+              f"{r['median_update_s']:14.3f} {r['store_bytes'] / 1e9:20.2f} {r['steps'][-1]['rss_gb']:9.2f}")
+    by = {(r["scene"], r["budget_bytes"]): r["median_update_s"] for r in runs}
+    if args.collapse:
+        result["collapse_over_spread"] = by[("collapse", budget)] / by[("spread", budget)]
+        result["collapse_over_room"] = by[("collapse", budget)] / by[("room", budget)]
+        print(f"collapse / spread = {result['collapse_over_spread']:.2f}, collapse / room = "
+              f"{result['collapse_over_room']:.2f}")
+    if args.capacity_x:
+        result["capacity_ratio"] = by[("room", budget * args.capacity_x)] / by[("room", budget)]
+        print(f"{args.capacity_x:g}x budget / 1x budget median update = {result['capacity_ratio']:.2f}")
+    if args.forward:
+        f = result["forward"]
+        result["update_over_forward"] = by[(scenes[0], budget)] / f["forward_s"]
+        print(f"forward of one chunk {f['forward_s']:.1f} s (compile {f['forward_compile_s']:.1f} s); "
+              f"update / forward = {result['update_over_forward']:.3f}")
+    os.makedirs(os.path.dirname(args.out), exist_ok=True)
+    tmp = args.out + ".tmp"
+    with open(tmp, "w") as fh:
+        json.dump(result, fh, indent=1)
+    os.replace(tmp, args.out)
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
