@@ -109,7 +109,7 @@ def peak_rss_gb() -> float:
 
 def run_scene(cfg, args, scene: str, budget_bytes: int) -> dict:
     dtype = jnp.dtype(args.dtype)
-    opts = stac_jax.CacheConfig.stac(store_budget_bytes=int(budget_bytes), max_voxels=1 << 20)
+    opts = stac_jax.CacheConfig.stac(store_budget_bytes=int(budget_bytes), max_voxels=args.max_voxels or 1 << 20)
     policy = StacPolicy(cfg, opts, CameraCacheMode.PER_ITERATION, dtype)
     shape = StreamShape(1, args.chunk, args.height, args.width)
     cache = jax.tree.map(lambda x: jnp.array(x, copy=True), policy.init(shape))
@@ -191,12 +191,15 @@ def main():
     ap.add_argument("--capacity-x", type=float, default=0.0, help="also run the room with this many times the budget")
     ap.add_argument("--forward", action="store_true", help="also time one forward pass of a random model")
     ap.add_argument("--layers", type=int, default=24, help="aggregator depth L (released: 24)")
+    ap.add_argument("--max-voxels", type=int, default=0, help="cap V (0: the budget decides)")
+    ap.add_argument("--heads", type=int, default=16, help="heads H (released: 16; head dim stays 64)")
     ap.add_argument("--size", default="392x518", help="frame HxW (released: 392x518)")
     ap.add_argument("--lap", type=int, default=300, help="frames per orbit of the room")
     ap.add_argument("--out", default=os.path.join(ROOT, "bench", "out", "stac_update.json"))
     args = ap.parse_args()
     args.height, args.width = (int(x) for x in args.size.split("x"))
-    cfg = dataclasses.replace(ModelConfig.released(), depth=args.layers,
+    cfg = dataclasses.replace(ModelConfig.released(), depth=args.layers, num_heads=args.heads,
+                              embed_dim=64 * args.heads, enc_heads=args.heads, cam_heads=args.heads,
                               dpt_layers=tuple(min(i, args.layers - 1) for i in ModelConfig.released().dpt_layers))
     print(f"L={cfg.depth} H={cfg.num_heads} D={cfg.head_dim} {args.height}x{args.width} "
           f"P={cfg.tokens_per_frame(args.height, args.width)} chunk {args.chunk} {args.dtype}, "

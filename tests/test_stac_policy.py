@@ -302,9 +302,10 @@ def _masked_tail(out, t_valid):
     """A chunk whose frames >= t_valid are padding: their outputs are garbage (finite) and their column sums 0."""
     n = t_valid * P
     k = out.agg_k.at[:, :, n:].set(7.0)
+    v = out.agg_v.at[:, :, n:].set(-7.0)
     colsum = out.agg_colsum.at[..., out.agg_colsum.shape[-1] - (out.agg_k.shape[2] - n):].set(0.0)
     pts = out.world_points.at[:, t_valid:].set(0.3)
-    return out._replace(agg_k=k, agg_v=k, agg_colsum=colsum, world_points=pts)
+    return out._replace(agg_k=k, agg_v=v, agg_colsum=colsum, world_points=pts)
 
 
 def _assert_same_cache(a, b, msg=""):

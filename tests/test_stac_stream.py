@@ -76,6 +76,7 @@ def test_200_frame_stream_has_bounded_memory(s3r_model, s3r_ref, name):
     warm = [r for r in results if r.index >= 8]
     runtime = {r.stats["kv_bytes_runtime"] for r in warm}
     assert len(runtime) == 1  # the attended arrays never grow
+    assert len({r.stats["device_bytes"] for r in results}) == 1  # nothing allocated grows either
     for r in results:
         assert r.stats["kv_bytes_total"] <= r.stats["kv_bytes_runtime"] + r.stats["voxel_bytes_allocated"]
     last = results[-1].stats
@@ -90,12 +91,22 @@ def test_200_frame_stream_has_bounded_memory(s3r_model, s3r_ref, name):
         assert last["anchors"] == 0
 
 
-def test_table_full_drops_new_voxels_and_keeps_running(s3r_model, s3r_ref):
-    results, _ = run(s3r_model, synthetic_stream(s3r_ref, 40), stac_jax.CacheConfig.stac(max_voxels=4, conf_threshold=1.0))
+@pytest.mark.parametrize("when_full", ["evict_lru", "drop_new"])
+def test_full_table_evicts_or_drops_and_keeps_running(s3r_model, s3r_ref, when_full):
+    """A 4-voxel table on an 80-frame stream (the short version of bench/stac_long_stream.py): the default evicts
+    the least recently used voxels (counted) and keeps remembering new places; the DROP_NEW ablation drops the new
+    places' tokens. Either way one compilation, constant device bytes, finite outputs."""
+    cache = stac_jax.CacheConfig.stac(max_voxels=4, conf_threshold=1.0, when_full=when_full)
+    results, session = run(s3r_model, synthetic_stream(s3r_ref, 80), cache, fresh=True)
     last = results[-1].stats
+    assert session.traces == 1
     assert last["active_voxels"] == 4
-    assert last["dropped_tokens"] > 0
-    assert all(np.all(np.isfinite(r.world_points)) for r in results)
+    assert len({r.stats["device_bytes"] for r in results}) == 1
+    assert all(np.all(np.isfinite(r.world_points)) and np.all(np.isfinite(r.pose_enc)) for r in results)
+    if when_full == "evict_lru":
+        assert last["evicted_voxels"] > results[40].stats["evicted_voxels"] > 0  # still evicting: new places kept
+    else:
+        assert last["evicted_voxels"] == 0 and last["dropped_tokens"] > 0
 
 
 def test_no_confident_points_reduces_to_temporal_cache(s3r_model, s3r_ref):

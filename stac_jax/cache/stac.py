@@ -319,7 +319,7 @@ class StacPolicy:
         out = {"kv_bytes_runtime": runtime}
         if cache.extra.store is not None:
             used = (np.asarray(stats["merged_entries"]) + np.asarray(stats["buffered_entries"])) * self.entry_bytes()
-            out["voxel_bytes"] = used
+            out["voxel_bytes"] = int(used) if used.ndim == 0 else used  # per stream
             b = int(cache.extra.store.n_used.shape[0])
             out["voxel_bytes_allocated"] = voxel.voxel_store_bytes(cache.extra.store) // b  # per stream
         else:
