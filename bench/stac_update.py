@@ -6,9 +6,9 @@
 Synthetic outputs (no model): random keys/values, uniform column sums, and world points of a pinhole camera
 (60° horizontal field of view) orbiting inside a 3×3×3 box room (radius 0.5, looking outward, one lap every
 `--lap` frames), so every patch lands on a wall. Scenes: `room` (the orbit), `collapse` (every point of every frame
-at one place: every evicted token of a chunk shares ONE voxel, issue 11's worst case) and `spread` (token i of a
-frame in voxel i mod min(V, P) of a fixed grid: the chunk's tokens spread over as many distinct voxels as the store
-holds). `--collapse` runs the room, collapse and spread scenes side by side in this one process.
+at one place: every evicted token of a chunk shares ONE voxel, issue 11's worst case) and `spread` (patch i of frame
+f in grid voxel (f·patches + i) mod min(V, 4·chunk·patches): every token of a chunk in its own voxel when the store
+holds that many, cycling over a fixed set so nothing is evicted once warm). `--collapse` runs the room, collapse and spread scenes side by side in this one process.
 `--capacity-x K` also runs the room scene with K× the budget (capacity independence).
 `--forward` also times one forward pass of a chunk of a random model of the same size (`--layers` aggregator
 layers; random parameters from `jax.eval_shape` + a fast random init), after the update runs.
@@ -39,7 +39,8 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 import stac_jax  # noqa: E402
-from stac_jax.cache.stac import StacPolicy, cache_device_bytes  # noqa: E402
+from stac_jax.cache import stac as stac_mod  # noqa: E402
+from stac_jax.cache.stac import StacPolicy  # noqa: E402
 from stac_jax.config import CameraCacheMode, ModelConfig  # noqa: E402
 from stac_jax.step import StreamShape  # noqa: E402
 
@@ -78,9 +79,9 @@ def scene_points(scene: str, frame: int, height: int, width: int, lap: int, voxe
         return room_points(frame, height, width, lap)
     if scene == "collapse":
         return np.broadcast_to(np.float32([0.01, 0.02, 0.03]), (height, width, 3)).copy()
-    # spread: patch (i, j) -> grid voxel (p mod n_spread), the same for every pixel of the patch
+    # spread: patch i of frame f -> grid voxel (f * patches + i) mod n_spread, the same for every pixel of the patch
     ph, pw = height // 14, width // 14
-    idx = (np.arange(ph * pw) % n_spread).reshape(ph, pw)
+    idx = ((frame * ph * pw + np.arange(ph * pw)) % n_spread).reshape(ph, pw)
     grid = np.stack([idx % 64, (idx // 64) % 64, idx // 4096], axis=-1) * voxel + voxel / 2
     pts = np.repeat(np.repeat(grid, 14, axis=0), 14, axis=1)
     out = np.zeros((height, width, 3), np.float32)
@@ -114,7 +115,7 @@ def run_scene(cfg, args, scene: str, budget_bytes: int) -> dict:
     shape = StreamShape(1, args.chunk, args.height, args.width)
     cache = jax.tree.map(lambda x: jnp.array(x, copy=True), policy.init(shape))
     V = policy.voxel_slots()
-    n_spread = min(V, cfg.tokens_per_frame(args.height, args.width))
+    n_spread = min(V, 4 * args.chunk * (cfg.tokens_per_frame(args.height, args.width) - cfg.patch_start_idx))
 
     def update(c, o, fi):
         return policy.update(c, o, fi, jnp.ones(fi.shape, bool), shape)
@@ -146,7 +147,7 @@ def run_scene(cfg, args, scene: str, budget_bytes: int) -> dict:
               flush=True)
     times = [r["update_s"] for r in rows[2:]] or [r["update_s"] for r in rows]
     res = dict(scene=scene, budget_bytes=int(budget_bytes), voxel_slots=V, compile_s=compile_s,
-               median_update_s=float(np.median(times)), steps=rows, device_bytes=cache_device_bytes(cache),
+               median_update_s=float(np.median(times)), steps=rows, device_bytes=stac_mod.cache_device_bytes(cache),
                store_bytes=int(sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(cache.extra.store))))
     del cache
     return res

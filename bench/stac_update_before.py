@@ -22,6 +22,8 @@ def main():
     ap.add_argument("--steps", type=int, default=4)
     ap.add_argument("--max-voxels", type=int, default=2048)
     ap.add_argument("--scene", default="room")
+    ap.add_argument("--heads", type=int, default=16)
+    ap.add_argument("--size", default="392x518")
     args = ap.parse_args()
     sys.path.insert(0, os.path.abspath(args.checkout))
     sys.path.insert(1, os.path.join(ROOT, "bench"))
@@ -37,23 +39,26 @@ def main():
     from stac_update import synth_out  # the workload (this checkout's bench)
 
     assert os.path.abspath(stac_jax.__file__).startswith(os.path.abspath(args.checkout)), stac_jax.__file__
-    cfg = dataclasses.replace(ModelConfig.released(), depth=args.layers,
+    hh, ww = (int(x) for x in args.size.split("x"))
+    cfg = dataclasses.replace(ModelConfig.released(), depth=args.layers, num_heads=args.heads,
+                              embed_dim=64 * args.heads, enc_heads=args.heads, cam_heads=args.heads,
                               dpt_layers=tuple(min(i, args.layers - 1) for i in ModelConfig.released().dpt_layers))
     policy = StacPolicy(cfg, stac_jax.CacheConfig.stac(max_voxels=args.max_voxels), CameraCacheMode.PER_ITERATION,
                         jnp.float32)
-    shape = StreamShape(1, 4, 392, 518)
+    shape = StreamShape(1, 4, hh, ww)
     cache = jax.tree.map(lambda x: jnp.array(x, copy=True), policy.init(shape))
     step = jax.jit(lambda c, o, fi: policy.update(c, o, fi, shape), donate_argnums=(0,))
     key = jax.random.PRNGKey(0)
     for i in range(args.steps):
         key, sub = jax.random.split(key)
-        out = synth_out(cfg, cache, 4 * i, 4, 392, 518, args.scene, 300, 0.05, min(args.max_voxels, 1041),
+        patches = (hh // 14) * (ww // 14)
+        out = synth_out(cfg, cache, 4 * i, 4, hh, ww, args.scene, 300, 0.05, min(args.max_voxels, 16 * patches),
                         jnp.float32, sub)
         fi = jnp.arange(4 * i, 4 * i + 4, dtype=jnp.int32)
         t0 = time.perf_counter()
         cache, stats = step(cache, out, fi)
         jax.block_until_ready(cache)
-        print(f"before {args.scene} L={args.layers} step {i} update {time.perf_counter() - t0:8.3f} s "
+        print(f"before {args.scene} L={args.layers} H={args.heads} {args.size} step {i} update {time.perf_counter() - t0:8.3f} s "
               f"voxels {int(stats['active_voxels'])} dropped {int(stats['dropped_tokens'])}", flush=True)
 
 

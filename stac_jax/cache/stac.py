@@ -5,16 +5,20 @@ tokens in the same slot index, which is fine because attention is per head):
 
     [ reference: P | window: s*P (ring of s frame slots) | anchors: K | retrieved: R ]
 
-One update, batched over all layers (vmapped over the batch), after the chunk's forward pass:
+One update, for B streams and all layers at once, after the chunk's forward pass (`update(cache, out, frame_idx
+[B, T], frame_valid [B, T], shape)`; invalid frames change nothing):
 
   1. scores   s ← γ·s + colsum for cached temporal tokens; the chunk's tokens start at their own column sum;
-  2. voxels   the chunk's patch tokens get a voxel from their predicted world point (bilinear at the patch
-              centre), when its confidence exceeds `conf_threshold`; special tokens get none;
-  3. window   the chunk's frames take their ring slots; the tokens they displace leave the window;
+  2. voxels   the chunk's valid patch tokens get a voxel from their predicted world point (bilinear at the patch
+              centre), when its confidence exceeds `conf_threshold`; special tokens get none. A full table evicts
+              its least recently used voxels (`when_full`);
+  3. window   the chunk's valid frames take their ring slots; the tokens they displace leave the window;
   4. anchors  Top-K by score among (old anchors ∪ leaving tokens), per (layer, head); the rest are evicted;
-  5. merge    evicted tokens with a voxel are merged into the voxel store (Algorithm 1); others are dropped;
+  5. merge    evicted tokens whose voxel is still in the store are merged into it (Algorithm 1); others are dropped;
   6. retrieve the voxels near the chunk's points (radius × voxel size) give up to R tokens for the NEXT step,
               with bias log n for merged representatives.
+
+Steps 1, 3, 4 run per stream under `vmap` (no loops); 2, 5, 6 take the batch natively (voxel.py, retrieval.py).
 """
 from __future__ import annotations
 
