@@ -8,7 +8,8 @@ Synthetic outputs (no model): random keys/values, uniform column sums, and world
 `--lap` frames), so every patch lands on a wall. Scenes: `room` (the orbit), `collapse` (every point of every frame
 at one place: every evicted token of a chunk shares ONE voxel, issue 11's worst case) and `spread` (patch i of frame
 f in grid voxel (f·patches + i) mod min(V, 4·chunk·patches): every token of a chunk in its own voxel when the store
-holds that many, cycling over a fixed set so nothing is evicted once warm). `--collapse` runs the room, collapse and spread scenes side by side in this one process.
+holds that many, cycling over a fixed set so nothing is evicted once warm).
+`--collapse` runs the room, collapse and spread scenes side by side in this one process.
 `--capacity-x K` also runs the room scene with K× the budget (capacity independence).
 `--forward` also times one forward pass of a chunk of a random model of the same size (`--layers` aggregator
 layers; random parameters from `jax.eval_shape` + a fast random init), after the update runs.
@@ -127,8 +128,8 @@ def run_scene(cfg, args, scene: str, budget_bytes: int) -> dict:
     for i in range(args.steps):
         frame0 = i * args.chunk
         key, sub = jax.random.split(key)
-        out = synth_out(cfg, cache, frame0, args.chunk, args.height, args.width, scene, args.lap, opts.stac_options.voxel_size,
-                        n_spread, dtype, sub)
+        out = synth_out(cfg, cache, frame0, args.chunk, args.height, args.width, scene, args.lap,
+                        opts.stac_options.voxel_size, n_spread, dtype, sub)
         jax.block_until_ready(out)
         fi = jnp.arange(frame0, frame0 + args.chunk, dtype=jnp.int32)[None]
         if i == 0:

@@ -58,7 +58,8 @@ def main():
         t0 = time.perf_counter()
         cache, stats = step(cache, out, fi)
         jax.block_until_ready(cache)
-        print(f"before {args.scene} L={args.layers} H={args.heads} {args.size} step {i} update {time.perf_counter() - t0:8.3f} s "
+        print(f"before {args.scene} L={args.layers} H={args.heads} {args.size} step {i} "
+              f"update {time.perf_counter() - t0:8.3f} s "
               f"voxels {int(stats['active_voxels'])} dropped {int(stats['dropped_tokens'])}", flush=True)
 
 
