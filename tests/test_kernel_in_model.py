@@ -25,7 +25,9 @@ def test_pallas_interpret_kernel_is_a_drop_in_for_xla_in_stac(s3r_model, s3r_ref
     monkeypatch.setattr(attention, "pallas_biased_attention", counting)
     clear_step_cache()
     frames = [np.clip(f * 0.98, 0, 1) for f in frames_of(s3r_ref)] + list(frames_of(s3r_ref)[:4])  # 12 frames
-    cache = stac_jax.CacheConfig.stac(max_voxels=64, conf_threshold=1.0, window_frames=2, chunk_size=2)
+    # a 64-voxel table fills on this stream; drop_new keeps the old voxels (with content) so retrieval stays active
+    cache = stac_jax.CacheConfig.stac(max_voxels=64, conf_threshold=1.0, window_frames=2, chunk_size=2,
+                                      when_full="drop_new")
     runs = {}
     for impl in ("xla", "pallas_interpret"):
         session = stac_jax.Session(s3r_model, cache=cache, attention=impl)
