@@ -84,11 +84,7 @@ def test_three_streams_in_one_step_equal_three_sessions(s3r_model, videos, name)
             assert a.stats["frames_seen"] == b.stats["frames_seen"]
 
 
-@pytest.mark.parametrize("name", [
-    "full", "window",
-    pytest.param("stac", marks=pytest.mark.xfail(strict=True, reason="needs the masked STAC update (helper S); "
-                                                 "main's policy updates masked frames of a partial chunk")),
-])
+@pytest.mark.parametrize("name", ["full", "window", "stac"])
 def test_partial_last_chunk_compiles_once_and_equals_unpadded(s3r_model, videos, name):
     """9 = 4·2 + 1 frames with chunk 4: the last chunk runs 1 frame and 3 masked ones in the same compiled step
     (traces == 1), and equals a 1-frame step on the same cache (the unpadded chunk), cache included."""
