@@ -39,7 +39,8 @@ class AttentionImpl(enum.Enum):
     """Which implementation `biased_attention` runs."""
 
     AUTO = "auto"  # PALLAS on a GPU default backend, XLA otherwise
-    XLA = "xla"  # plain jnp, chunked over queries
+    XLA = "xla"  # plain jnp, chunked over queries (the cache attention: blocked, only the filled key blocks)
+    XLA_DENSE = "xla_dense"  # plain jnp over every key, no dynamic loop: differentiable (training)
     PALLAS = "pallas"  # the Triton-lowered Pallas kernel, natively (GPU only)
     PALLAS_INTERPRET = "pallas_interpret"  # the same kernel in Pallas interpret mode (any backend)
 
@@ -117,7 +118,7 @@ def biased_attention(q, k, v, bias, *, scale=None, q_mask=None, return_colsum=Tr
     Pallas kernel, `query_chunk` the XLA path. Inputs are validated before anything runs.
     """
     chosen = resolve_impl(impl)
-    if chosen is AttentionImpl.XLA:
+    if chosen in (AttentionImpl.XLA, AttentionImpl.XLA_DENSE):
         return xla_biased_attention(q, k, v, bias, scale=scale, q_mask=q_mask,
                                     return_colsum=return_colsum, query_chunk=query_chunk)
     return pallas_biased_attention(q, k, v, bias, scale=scale, q_mask=q_mask,
@@ -140,6 +141,9 @@ def context_attention(q, own, ctx, *, impl: AttentionImpl = AttentionImpl.AUTO, 
     keys = jnp.concatenate([k_own, k_ctx.astype(k_own.dtype)], axis=1)  # [B, N + C, H, D]: own keys first
     vals = jnp.concatenate([v_own, v_ctx.astype(v_own.dtype)], axis=1)
     bias = jnp.concatenate([bias_own.astype(jnp.float32), bias_ctx.astype(jnp.float32)], axis=-1)
+    if chosen is AttentionImpl.XLA_DENSE:  # every key, empty slots masked by their -inf bias
+        out, _, _ = xla_biased_attention(q, keys, vals, bias, return_colsum=False)
+        return out
     kv_len = k_own.shape[1] + filled_length(bias_ctx)
     out, _, _ = pallas_biased_attention(q, keys, vals, bias, return_colsum=False, kv_len=kv_len,
                                         interpret=chosen is AttentionImpl.PALLAS_INTERPRET)

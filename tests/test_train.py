@@ -22,6 +22,7 @@ from stac_jax.train import losses
 from stac_jax.train.cli import main as cli_main
 from stac_jax.train.data import Batch, DataConfig, make_batch
 from stac_jax.train.forward import causal_forward
+from stac_jax.attention import AttentionImpl
 from stac_jax.train.loop import TrainConfig, fresh_state, init_params, train, train_step_for
 from stac_jax.train.optim import OptimConfig
 from stac_jax.train.sizes import ModelSize, model_config
@@ -34,7 +35,7 @@ MICRO = model_config(ModelSize.MICRO, img_size=H)
 
 @functools.lru_cache(maxsize=None)
 def _forward(chunk: int):
-    model = CausalVGGT(MICRO)
+    model = CausalVGGT(MICRO, attention=AttentionImpl.XLA_DENSE)  # the training model (differentiable)
     return jax.jit(lambda params, images: causal_forward(model, params, images, chunk))
 
 

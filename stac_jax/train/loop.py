@@ -25,6 +25,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from stac_jax import checkpoint as ckpt
+from stac_jax.attention import AttentionImpl
+from stac_jax.model.stacking import stack_layers
 from stac_jax.config import ModelConfig, ModelKind, as_enum
 from stac_jax.model.vggt import CausalVGGT
 from stac_jax.train.data import Batch, DataConfig, make_batch
@@ -97,8 +99,8 @@ def init_params(cfg: ModelConfig, seed: int):
             return (rng.normal(0.0, 1.0, x.shape) * _TOKEN_STD[name]).astype(np.float32)
         raise ValueError(f"no initialisation rule for param {jax.tree_util.keystr(path)}")
 
-    shapes = ckpt.param_shapes(cfg)
-    return jax.tree.map(jnp.asarray, jax.tree_util.tree_map_with_path(leaf, shapes))
+    shapes = ckpt.param_shapes(cfg)  # the per-layer layout, so fan-ins are per layer and draws match it
+    return jax.tree.map(jnp.asarray, stack_layers(jax.tree_util.tree_map_with_path(leaf, shapes)))
 
 
 _STEP_CACHE: dict = {}  # compiled train steps shared by runs of the same configuration (tests, resumed pieces)
@@ -123,7 +125,7 @@ def fresh_state(cfg: TrainConfig):
 
 def make_train_step(cfg: TrainConfig, optimizer):
     """jitted (params, opt_state, batch) -> (params, opt_state, metrics); params and state donated."""
-    model = CausalVGGT(cfg.model, DTYPES[cfg.dtype])
+    model = CausalVGGT(cfg.model, DTYPES[cfg.dtype], attention=AttentionImpl.XLA_DENSE)  # differentiable
 
     def loss_fn(params, batch: Batch):
         out = causal_forward(model, params, batch.images, cfg.chunk, cfg.remat)
