@@ -50,7 +50,7 @@ def random_model(cfg: stac_jax.ModelConfig, seed: int = 0) -> Model:
             return np.ones(s.shape, np.float32)
         return (0.02 * rng.standard_normal(s.shape)).astype(np.float32)
 
-    return Model(jax.tree_util.tree_map_with_path(leaf, param_shapes(cfg)), cfg)
+    return Model(jax.tree_util.tree_map_with_path(leaf, param_shapes(cfg, stacked=True)), cfg)  # the model layout
 
 
 def videos(b: int, n: int, height: int, width: int) -> list[list[np.ndarray]]:
