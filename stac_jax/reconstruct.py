@@ -82,6 +82,7 @@ def reconstruct(inputs, checkpoint, out_dir, options: JobOptions = JobOptions(),
     out = OutputDir(out_dir, force=force, resume=resume)
     out.check()
     source = open_source(inputs, start=start, stride=stride, max_frames=max_frames, mode=options.mode)
+    out.protect(list(source.files) + [os.fspath(checkpoint), os.getcwd(), os.path.expanduser("~")])
     cache = CacheConfig.parse(options.cache, max_frames=len(source))
     model = load(checkpoint)
     session = Session(model, cache, options.chunk_size, dtype=options.dtype, preprocess_mode=options.mode)
@@ -112,7 +113,10 @@ def _restore(root, session, job, acc_opts, hw) -> PointAccumulator:
     ckpt = os.path.join(root, RESUME_DIR)
     if not os.path.isdir(ckpt) and os.path.isdir(ckpt + ".old"):  # killed in the middle of `_save`'s swap
         os.rename(ckpt + ".old", ckpt)
-    if not os.path.isdir(ckpt):  # killed before the first checkpoint: start over in the same folder
+    if not os.path.isdir(ckpt):  # killed before the first checkpoint: start over in the same folder, and drop
+        frames = os.path.join(root, "frames")  # the frames that run wrote (they may come from other options)
+        shutil.rmtree(frames, ignore_errors=True)
+        os.makedirs(frames)
         return PointAccumulator(*acc_opts)
     with open(os.path.join(ckpt, "job.json")) as f:
         saved = json.load(f)

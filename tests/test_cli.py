@@ -5,7 +5,9 @@ Every model run uses the default STAC cache with 4-frame chunks at 56x70, so the
 """
 from __future__ import annotations
 
+import json
 import os
+import shutil
 
 import numpy as np
 import pytest
@@ -185,6 +187,7 @@ def test_interrupted_run_resumes_bit_identically(full_run, tmp_path, capsys, mon
     assert "conf_percentile = 50.0, this one 40.0" in capsys.readouterr().err
     assert _reconstruct("--out", out, "--resume") == 0
     assert not partial.exists() and sorted(os.listdir(out)) == OUTPUTS
+    assert json.loads((out / "stats.json").read_text())["frames_resumed"] == 4  # resumed, not restarted
     for name in ("points.ply", "trajectory.txt", "scene.glb", "preview.png", "sparse/0/points3D.txt",
                  "sparse/0/images.txt", "sparse/0/cameras.txt"):
         assert (out / name).read_bytes() == (full_run / name).read_bytes(), name
@@ -217,3 +220,31 @@ def test_train_subcommand_reaches_the_training_cli(capsys):
         main(["train", "--help"])
     assert e.value.code == 0
     assert "usage: stac-jax train" in capsys.readouterr().out
+
+
+def test_force_never_replaces_a_folder_that_holds_the_inputs(tmp_path, capsys):
+    frames = tmp_path / "frames"
+    shutil.copytree(DEMO_FRAMES, frames)
+    before = sorted(os.listdir(frames))
+    assert _reconstruct(frames, "--out", frames, "--force", "--max-frames", "4") == 2
+    assert "contains" in capsys.readouterr().err
+    assert sorted(os.listdir(frames)) == before
+    assert _reconstruct(frames, "--out", tmp_path, "--force", "--max-frames", "4") == 2  # a parent of them too
+    assert sorted(os.listdir(frames)) == before
+
+
+def test_resume_before_the_first_checkpoint_starts_over_cleanly(tmp_path, monkeypatch):
+    out = tmp_path / "out"
+    real_write = job.write_frame
+
+    def interrupt_at_6(directory, r):
+        if r.index == 6:  # no checkpoint yet (every 64 frames)
+            raise KeyboardInterrupt
+        real_write(directory, r)
+
+    monkeypatch.setattr(job, "write_frame", interrupt_at_6)
+    assert _reconstruct("--out", out) == 130
+    monkeypatch.setattr(job, "write_frame", real_write)
+    assert _reconstruct("--out", out, "--resume", "--max-frames", "4") == 0
+    assert sorted(os.listdir(out / "frames")) == [f"{i:06d}.npz" for i in range(4)]  # no stale frames 4, 5
+    assert json.loads((out / "stats.json").read_text())["frames"] == 4

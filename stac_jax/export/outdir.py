@@ -40,6 +40,16 @@ class OutputDir:
         if not os.access(parent, os.W_OK):
             raise OutputError(f"--out {out}: cannot write in {parent}")
 
+    def protect(self, paths) -> None:
+        """Refuse an `--out` that holds (or is) one of `paths` (the inputs, the checkpoint, the working or home
+        folder): replacing it with --force, or removing a failed run, must never delete what the user gave."""
+        out = os.path.realpath(self.out)
+        for path in paths:
+            real = os.path.realpath(os.fspath(path))
+            if os.path.commonpath([real, out]) == out:
+                raise OutputError(f"--out {self.out} contains {path}, which this run reads or runs in; choose "
+                                  "an output folder of its own")
+
     def begin(self) -> str:
         """Create (or, resuming, reuse) the partial folder; returns its path."""
         parent = os.path.dirname(self.out)
@@ -63,7 +73,12 @@ class OutputDir:
             old = f"{self.partial}.old"
             shutil.rmtree(old, ignore_errors=True)
             os.rename(self.out, old)
-        os.rename(self.partial, self.out)
+        try:
+            os.rename(self.partial, self.out)
+        except OSError:
+            if old:
+                os.rename(old, self.out)  # the old results go back where they were
+            raise
         if old:
             shutil.rmtree(old)
 
