@@ -36,7 +36,8 @@ def clear_step_cache() -> None:
 
 def _jitted_step(cache: StreamCache):
     mesh = api.mesh_of(cache)
-    key = None if mesh is None else (mesh.devices.tobytes(), mesh.axis_names)
+    # a sharded step pins its outputs to this cache's shardings (and treedef, spec included): one per spec
+    key = None if mesh is None else (mesh.devices.tobytes(), mesh.axis_names, cache.spec)
     if key not in _STEP_CACHE:
         def fresh_step(params, cache, frames, frame_valid):  # a new function: jit caches per function
             return api.step(params, cache, frames, frame_valid)

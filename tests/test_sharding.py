@@ -45,6 +45,12 @@ SCRIPT = textwrap.dedent('''
                 worst = max(worst, float(np.abs(x - y).max() / max(1.0, np.abs(y).max())))
             assert a.stats["kv_bytes_total"] == b.stats["kv_bytes_total"]
     assert worst <= 1e-5, worst
+
+    # another configuration on the same devices gets its own sharded step (outputs pinned to its own cache)
+    second = list(stac_jax.stream_many(videos[:2], model, cache=stac_jax.CacheConfig.window(3), chunk_size=2,
+                                       devices=4))
+    assert [r.index for i, r in second if i == 0] == list(range(5))
+    assert all(np.isfinite(r.depth).all() for _, r in second)
     print("OK", worst)
 ''')
 

@@ -68,7 +68,7 @@ def _near(img: np.ndarray, rgb, tol: int = 50) -> int:
     return int(np.sum(np.all(np.abs(img.astype(int) - rgb) <= tol, axis=-1)))
 
 
-MIN_PIXELS = (500, 2000, 50)  # points, the frame's points, frusta (of 800x600; each is far more when drawn)
+MIN_PIXELS = (500, 2000, 1000)  # points, the frame's points, frusta (of 800x600; a page without a scene: ~600 blue, ~150 red/yellow GUI pixels)
 
 
 def _counts(img: np.ndarray) -> tuple[int, int, int]:
