@@ -121,7 +121,9 @@ for meta in sorted(work.glob("*.meta")):
     parts[name] = part
 summary = {"suite": "bench/gpu_suite.sh", "mode": mode, "device": device, "host": platform.node(),
            "total_s": int(time.time()) - start, "parts": parts,
-           "ok": all(p.get("rc") in (0, None) for p in parts.values())}
+           # a part skipped for want of time is not a pass; only a part whose script is absent may be skipped
+           "ok": all(p.get("rc") == 0 or (p.get("rc") is None and "budget" not in p.get("skipped", ""))
+                     for p in parts.values())}
 tmp = out + ".tmp"
 with open(tmp, "w") as f:
     json.dump(summary, f, indent=1)

@@ -28,8 +28,10 @@ process builds its own streams' rows of the frames with `jax.make_array_from_pro
 from __future__ import annotations
 
 import functools
+from collections.abc import Mapping
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
@@ -37,6 +39,7 @@ from stac_jax.attention import AttentionImpl
 from stac_jax.checkpoint import Model
 from stac_jax.config import CacheConfig, CameraCacheMode, as_enum
 from stac_jax.io import preprocess_frame
+from stac_jax.model.stacking import is_stacked
 from stac_jax.step import DTYPES, StepOut, StreamCache, StreamShape, StreamSpec, batch_axes, policy_for, run_step
 
 STREAMS = "streams"  # the mesh axis the streams are sharded over
@@ -127,6 +130,12 @@ def step(model_or_params, cache: StreamCache, frames, frame_valid=None, *,
         if model_or_params.config != cache.spec.model:
             raise ValueError("the model's config differs from the one the cache was built for")
         params = model_or_params.params
+    if not jnp.issubdtype(jnp.result_type(frames), jnp.floating):
+        raise TypeError(f"frames must be float in [0, 1] (preprocessed, e.g. stac_jax.preprocess); got dtype "
+                        f"{jnp.result_type(frames)}")
+    if isinstance(params, Mapping) and not is_stacked(params):
+        raise ValueError("params are in the per-layer layout of a checkpoint file; the model runs on layer-stacked "
+                         "params: load them with stac_jax.load, or apply stac_jax.model.stacking.stack_layers")
     return run_step(cache.spec, policy_for(cache.spec), params, cache, frames, frame_valid, return_layers)
 
 

@@ -106,6 +106,8 @@ def xla_context_attention(q, own, ctx: CacheView, *, key_block: int | None = Non
     k_own, v_own, bias_own = own
     b, t, h, d = q.shape
     c = ctx.k.shape[-3]
+    if key_block is not None and (isinstance(key_block, bool) or not isinstance(key_block, int) or key_block < 1):
+        raise ValueError(f"key_block must be a positive int or None, got {key_block!r}")
     bk = key_block_size(b, h, t, c) if key_block is None else int(min(key_block, c))
     precision = matmul_precision(q.dtype)
     qh = jnp.transpose(q, (0, 2, 1, 3))  # [B, H, T, D]

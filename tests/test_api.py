@@ -104,3 +104,13 @@ def test_partial_last_chunk_compiles_once_and_equals_unpadded(s3r_model, videos,
         close(getattr(got[8], field), np.asarray(getattr(out, field))[0, 0])
     for a, b in zip(jax.tree.leaves(session.cache), jax.tree.leaves(cache)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=1e-5)  # masked frames: no change
+
+
+def test_step_refuses_unpreprocessed_frames_and_per_layer_params(s3r_model):
+    from stac_jax.model.stacking import unstack_layers
+
+    cache = stac_jax.init_cache(s3r_model, CacheConfig.window(size=4), batch=1, chunk=4, height=56, width=70)
+    with pytest.raises(TypeError, match="frames must be float"):
+        stac_jax.step(s3r_model.params, cache, np.zeros((1, 4, 56, 70, 3), np.uint8))
+    with pytest.raises(ValueError, match="per-layer layout"):
+        stac_jax.step(unstack_layers(s3r_model.params), cache, np.zeros((1, 4, 56, 70, 3), np.float32))

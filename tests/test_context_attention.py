@@ -113,3 +113,16 @@ def test_bfloat16_matches_the_reference_in_bfloat16():
     want = reference(q, own, ctx, 1).astype(jnp.float32)
     # bf16 inputs and p @ v in bf16 on both sides; float32 softmax statistics: bf16 rounding of the output only
     assert float(jnp.abs(got - want).max()) <= 2e-2
+
+
+@pytest.mark.parametrize("key_block", [0, -4, 2.5, True])
+def test_a_bad_key_block_is_refused_by_name(key_block):
+    import jax.numpy as jnp
+
+    from stac_jax.context_attention import CacheView, xla_context_attention
+
+    q = jnp.zeros((1, 2, 1, 8))
+    own = (jnp.zeros((1, 2, 1, 8)), jnp.zeros((1, 2, 1, 8)), jnp.zeros((1, 1, 2)))
+    ctx = CacheView(jnp.zeros((1, 4, 1, 8)), jnp.zeros((1, 4, 1, 8)), jnp.zeros((1, 1, 4)))
+    with pytest.raises(ValueError, match="key_block"):
+        xla_context_attention(q, own, ctx, key_block=key_block)
