@@ -192,7 +192,8 @@ class StacPolicy:
                          evicted_voxels=store.evicted, retrieval_overflow=overflow)
         stats["cached_temporal"] = per_lh(tmp.valid)
         slots = jnp.where(frame_valid, fr.frame_slot(frame_idx, o.camera_frames), cache.cam.bias.shape[-1])
-        cam = self._write_camera(cache.cam, out.cam_k, out.cam_v, slots)
+        # slots [B, T] are out of range for invalid frames: their writes drop (no vmap: no whole-cache transposes)
+        cam = fr.write_camera(cache.cam, out.cam_k, out.cam_v, slots, self.shared)
         ext = StacState(tmp.scores, tmp.win_slot, tmp.win_code, tmp.anc_slot, tmp.anc_code, store, tmp.rng)
         agg = fr.KVSlots(kc, vc, jnp.swapaxes(new_bias, 0, 1))
         return cache._replace(agg=agg, cam=cam, extra=ext), stats
@@ -216,17 +217,6 @@ class StacPolicy:
         rk, rv, rbias, rok, n_ret = retrieval.retrieve_slots(store, slots, slots_ok, r, count_bias=o.count_bias)
         rbias = jnp.where(rok, rbias, NEG_INF)
         return store, (rk, rv, rbias), n_ret, overflow
-
-    def _write_camera(self, cam, k_new, v_new, slots):
-        """Per-stream camera-cache write; slots [B, T] (out of range for invalid frames: dropped)."""
-        def one(k, v, bias, kn, vn, sl):  # one stream, the B axis restored as size 1
-            c = fr.write_camera(fr.CameraSlots(k[:, :, None], v[:, :, None], bias[:, None]), kn[:, :, None],
-                                vn[:, :, None], sl, self.shared)
-            return c.k[:, :, 0], c.v[:, :, 0], c.bias[:, 0]
-
-        k, v, bias = jax.vmap(one, in_axes=(2, 2, 1, 2, 2, 0), out_axes=(2, 2, 1))(cam.k, cam.v, cam.bias, k_new,
-                                                                                  v_new, slots)
-        return fr.CameraSlots(k, v, bias)
 
     def _temporal_one(self, kc, vc, bias, ext: StacState, k_new, v_new, colsum, frame_idx, frame_valid, ok,
                       tok_slot, tok_code) -> _Temporal:
