@@ -120,7 +120,7 @@ class _Engine:
     def start(self, streams: int, hw):
         n = 1 if self.devices is None else len(self.devices)
         batch = -(-streams // n) * n  # streams padded to a multiple of the devices (the extra rows stay masked)
-        check_cache_fits(self.policy, StreamShape(batch, self.chunk_size, *hw))
+        check_cache_fits(self.policy, StreamShape(batch // n, self.chunk_size, *hw))  # what one device holds
         self.cache = api.init_cache(self.model, self.cache_config, batch=batch, chunk=self.chunk_size,
                                     height=hw[0], width=hw[1], devices=self.devices, **self.spec_args)
         self.params = api.replicate(jax.tree.map(jax.numpy.asarray, self.model.params), self.cache)

@@ -311,6 +311,7 @@ def _masked_tail(out, t_valid):
 def _assert_same_cache(a, b, msg=""):
     """Integer / bool leaves exactly; float leaves to 1e-5 (batched and single-stream programs are compiled for
     different shapes, so XLA may fuse the float arithmetic differently)."""
+    assert jax.tree.structure(a) == jax.tree.structure(b), f"{msg}: the caches have different structures"
     for path, x, y in zip(jax.tree_util.tree_leaves_with_path(a), jax.tree.leaves(a), jax.tree.leaves(b)):
         x, y, name = np.asarray(x), np.asarray(y), f"{msg} {jax.tree_util.keystr(path[0])}"
         if np.issubdtype(x.dtype, np.floating):
