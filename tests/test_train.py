@@ -23,7 +23,8 @@ from stac_jax.train.cli import main as cli_main
 from stac_jax.train.data import Batch, DataConfig, make_batch
 from stac_jax.train.forward import causal_forward
 from stac_jax.attention import AttentionImpl
-from stac_jax.train.loop import TrainConfig, fresh_state, init_params, train, train_step_for
+from stac_jax.train.loop import TrainConfig, export_latest, fresh_state, init_params, train, train_step_for
+from stac_jax.train.snapshot import main as snapshot_main
 from stac_jax.train.optim import OptimConfig
 from stac_jax.train.sizes import ModelSize, model_config
 
@@ -162,6 +163,16 @@ def test_killed_run_resumes_to_the_uninterrupted_result(tmp_path):
     a, b = stac_jax.load(tmp_path / "whole" / "final"), stac_jax.load(resumed.final)
     for x, y in zip(jax.tree.leaves(a.params), jax.tree.leaves(b.params)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    # a snapshot of the newest training state equals the run's export; it refuses to overwrite or a non-run
+    assert snapshot_main([str(tmp_path / "whole"), str(tmp_path / "snap")]) == 0
+    snap = stac_jax.load(tmp_path / "snap")
+    for x, y in zip(jax.tree.leaves(a.params), jax.tree.leaves(snap.params)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    with pytest.raises(FileExistsError, match="exists"):
+        export_latest(tmp_path / "whole", tmp_path / "snap")
+    with pytest.raises(ValueError, match="not a training directory"):
+        export_latest(tmp_path / "snap", tmp_path / "snap2")
+    assert not (tmp_path / "snap2").exists()
     log = json.loads((tmp_path / "piece" / "log.json").read_text())["entries"]
     assert [e["step"] for e in log] == [1, 2, 3, 4]
     assert [e["objective"] for e in log] == [e["objective"] for e in whole_log]

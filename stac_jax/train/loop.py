@@ -70,6 +70,12 @@ class TrainConfig:
         d["size"] = self.size.value
         return d
 
+    @classmethod
+    def from_dict(cls, d: dict) -> "TrainConfig":
+        """Inverse of `to_dict` (a run directory's train_config.json)."""
+        return cls(**{**d, "data": DataConfig(**d["data"]), "optim": OptimConfig(**d["optim"]),
+                      "loss": LossConfig(**d["loss"])})
+
 
 _TOKEN_STD = {"pos_embed": 0.02, "cls_token": 1e-6, "register_tokens": 1e-6, "camera_token": 1e-6,
               "register_token": 1e-6, "mask_token": 0.0, "empty_pose_tokens": 0.0}
@@ -185,6 +191,45 @@ def _export(out: Path, params, cfg: TrainConfig, step: int) -> Path:
         shutil.rmtree(final)  # only reached on our own run directory (resume checked its train_config.json)
     os.replace(partial, final)
     return final
+
+
+def export_latest(run_dir, dest) -> tuple[Path, int]:
+    """Export the newest training checkpoint of `run_dir` as a stac_jax checkpoint at `dest` (must not exist).
+
+    For looking at a run while it trains; reads only. Returns (dest, step)."""
+    import orbax.checkpoint as ocp
+
+    run_dir, dest = Path(run_dir).absolute(), Path(dest).absolute()
+    cfg_path = run_dir / "train_config.json"
+    if not cfg_path.is_file():
+        raise ValueError(f"{run_dir} is not a training directory (no train_config.json)")
+    if dest.exists():
+        raise FileExistsError(f"{dest} exists; choose a new path")
+    cfg = TrainConfig.from_dict(json.loads(cfg_path.read_text()))
+    partial = dest.parent / f".{dest.name}.partial"
+    if partial.exists():
+        shutil.rmtree(partial)
+    params, opt_state = fresh_state(cfg)
+    target = jax.tree.map(ocp.utils.to_shape_dtype_struct, {"params": params, "opt_state": opt_state})
+    for attempt in range(3):  # a running trainer deletes old steps: copy the newest one away, then read the copy
+        steps = sorted(int(p.name) for p in (run_dir / "state").glob("[0-9]*") if p.is_dir())
+        if not steps:
+            raise ValueError(f"{run_dir / 'state'} holds no checkpoint yet")
+        step, copy = steps[-1], partial / "state"
+        try:
+            shutil.copytree(run_dir / "state" / str(step), copy / str(step))
+            with ocp.CheckpointManager(copy, options=ocp.CheckpointManagerOptions(read_only=True)) as manager:
+                params = manager.restore(step, args=ocp.args.StandardRestore(target))["params"]
+            break
+        except (FileNotFoundError, ValueError):
+            shutil.rmtree(partial, ignore_errors=True)
+            if attempt == 2:
+                raise
+    shutil.rmtree(partial)
+    ckpt.save(partial, params, cfg.model, ModelKind.STREAM3R,
+              extra={"training": {"steps": step, "config": cfg.to_dict()}})
+    os.replace(partial, dest)
+    return dest, step
 
 
 def train(cfg: TrainConfig, out, resume: bool = False, time_limit_s: float | None = None,
