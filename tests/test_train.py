@@ -132,6 +132,38 @@ def test_train_step_lowers_loss_on_fixed_batch():
     assert step._cache_size() == 1  # one compiled train step (train() below reuses it)
 
 
+def _nan_depth_batch(index):
+    b = make_batch(CFG.data, index)
+    return b._replace(depth=np.full_like(b.depth, np.nan))
+
+
+def test_non_finite_gradient_skips_the_update():
+    _, step = train_step_for(CFG)
+    params, state = fresh_state(CFG)
+    before = [np.asarray(x) for x in jax.tree.leaves((params, state))]
+    params, state, metrics = step(params, state, Batch(*(jnp.asarray(x) for x in _nan_depth_batch(0))))
+    assert float(metrics["skipped"]) == 1.0 and not np.isfinite(float(metrics["grad_norm"]))
+    after = [np.asarray(x) for x in jax.tree.leaves((params, state))]
+    for x, y in zip(before, after):
+        np.testing.assert_array_equal(x, y)  # params and optimiser state untouched
+    params, state, metrics = step(params, state, Batch(*(jnp.asarray(x) for x in make_batch(CFG.data, 0))))
+    assert float(metrics["skipped"]) == 0.0 and np.isfinite(float(metrics["max_conf"]))
+    assert any(not np.array_equal(x, np.asarray(y)) for x, y in zip(before, jax.tree.leaves(params)))
+    assert step._cache_size() == 1
+
+
+def test_a_run_that_keeps_skipping_is_stopped_as_diverged(tmp_path, monkeypatch):
+    import stac_jax.train.loop as loop
+
+    monkeypatch.setattr(loop, "make_batch", lambda data, index: _nan_depth_batch(index))
+    cfg = TrainConfig(**{**CFG.__dict__, "steps": loop.MAX_SKIPPED_IN_A_ROW + 2})
+    messages = []
+    with pytest.raises(FloatingPointError, match="diverged"):
+        train(cfg, tmp_path / "run", log=messages.append, log_every=100)
+    assert sum("update skipped" in m for m in messages) == loop.MAX_SKIPPED_IN_A_ROW
+    assert not (tmp_path / "run" / "final").exists()
+
+
 class _Killed(Exception):
     pass
 

@@ -36,6 +36,7 @@ from stac_jax.train.optim import OptimConfig, make_optimizer, schedule
 from stac_jax.train.sizes import ModelSize, model_config
 
 DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
+MAX_SKIPPED_IN_A_ROW = 10  # consecutive skipped (non-finite) updates after which a run counts as diverged
 
 
 @dataclasses.dataclass(frozen=True)
@@ -139,9 +140,14 @@ def make_train_step(cfg: TrainConfig, optimizer):
 
     def step(params, opt_state, batch: Batch):
         (_, parts), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, batch)
-        updates, opt_state = optimizer.update(grads, opt_state, params)
-        params = jax.tree.map(lambda p, u: p + u, params, updates)
-        return params, opt_state, {**parts, "grad_norm": _global_norm(grads)}
+        grad_norm = _global_norm(grads)
+        updates, new_opt_state = optimizer.update(grads, opt_state, params)
+        new_params = jax.tree.map(lambda p, u: p + u, params, updates)
+        # a non-finite gradient skips the update (params and optimiser state kept), as AMP's loss scaler does
+        finite = jnp.isfinite(grad_norm)
+        params, opt_state = jax.tree.map(lambda new, old: jnp.where(finite, new, old),
+                                         (new_params, new_opt_state), (params, opt_state))
+        return params, opt_state, {**parts, "grad_norm": grad_norm, "skipped": 1.0 - finite.astype(jnp.float32)}
 
     return jax.jit(step, donate_argnums=(0, 1))
 
@@ -264,8 +270,12 @@ def train(cfg: TrainConfig, out, resume: bool = False, time_limit_s: float | Non
             step += 1
             entries.append({"step": step, "time_s": time.perf_counter() - t_step, "lr": float(lr_at(step - 1)),
                             **metrics})
-            if not np.isfinite(metrics["objective"]):
-                raise FloatingPointError(f"step {step}: the loss is not finite ({metrics['objective']})")
+            if metrics["skipped"]:
+                log(f"step {step}: non-finite gradient (loss {metrics['objective']:.4f}); update skipped")
+            recent = entries[-MAX_SKIPPED_IN_A_ROW:]
+            if len(recent) == MAX_SKIPPED_IN_A_ROW and all(e.get("skipped", 0.0) for e in recent):
+                raise FloatingPointError(f"step {step}: the last {MAX_SKIPPED_IN_A_ROW} gradients were not finite "
+                                         f"(loss {metrics['objective']}); the run diverged")
             stop = time_limit_s is not None and time.perf_counter() - t0 > time_limit_s
             if step % cfg.checkpoint_every == 0 or step == cfg.steps or stop:
                 manager.save(step, args=ocp.args.StandardSave({"params": params, "opt_state": opt_state}))

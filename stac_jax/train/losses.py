@@ -86,5 +86,6 @@ def total_loss(out, batch, cfg: LossConfig) -> tuple[jnp.ndarray, dict]:
                  + cfg.depth_weight * (dep["conf"] + dep["reg"] + dep["grad"])
                  + cfg.point_weight * (pts["conf"] + pts["reg"] + pts["grad"]))
     parts = {"objective": objective, **{f"depth_{k}": v for k, v in dep.items()},
-             **{f"point_{k}": v for k, v in pts.items()}, **{f"camera_{k}": v for k, v in cam.items()}}
+             **{f"point_{k}": v for k, v in pts.items()}, **{f"camera_{k}": v for k, v in cam.items()},
+             "max_conf": jnp.maximum(jnp.max(out.depth_conf), jnp.max(out.world_points_conf))}  # drift watch
     return objective, parts
