@@ -151,6 +151,7 @@ class StacOptions:
     camera_frames: int = 256  # camera-head cache: frame 0 + the last camera_frames frames
     seed: int = 0  # for random selection
     chunk_size: int = 4  # frames per step when the Session's chunk_size is left as None (ablation CO: 1)
+    revisit_frames: int = 30  # stat `revisit_tokens`: retrieved tokens of voxels first seen > this many frames ago
 
     def __post_init__(self):
         if not 0.0 < self.gamma <= 1.0:
@@ -165,6 +166,8 @@ class StacOptions:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.anchor_frames < 0 or self.retrieval_frames < 0 or self.retrieval_radius < 0:
             raise ValueError("anchor_frames, retrieval_frames and retrieval_radius must be >= 0")
+        if int(self.revisit_frames) < 0:
+            raise ValueError(f"revisit_frames must be >= 0, got {self.revisit_frames}")
 
     def voxel_slots(self, layers: int, heads: int, head_dim: int, dtype) -> int:
         """V: voxel pages (G + E entries in every layer and head) that `store_budget_bytes` buys, capped by

@@ -143,7 +143,7 @@ def _gather_slots(x, slots):
     return jnp.take_along_axis(x, idx, axis=3)
 
 
-def _retrieve_impl(store: VoxelStore, slots, slots_ok, R: int, count_bias: bool):
+def _retrieve_impl(store: VoxelStore, slots, slots_ok, R: int, count_bias: bool, with_source: bool = False):
     TRACE_COUNTS["retrieve"] += 1
     L, H, V, G, E, D = store_dims(store)
     B, S = slots.shape
@@ -187,10 +187,13 @@ def _retrieve_impl(store: VoxelStore, slots, slots_ok, R: int, count_bias: bool)
         g_bias = jnp.zeros((B, L, H, R), jnp.float32)
     bias = jnp.where(from_g, g_bias, jnp.where(from_e, 0.0, -jnp.inf)).astype(jnp.float32)
     valid = from_g | from_e
-    return k, v, bias, valid, jnp.sum(valid, axis=(1, 2, 3), dtype=jnp.int32)
+    out = (k, v, bias, valid, jnp.sum(valid, axis=(1, 2, 3), dtype=jnp.int32))
+    if with_source:  # the store slot each output entry came from (-1: padding)
+        out += (jnp.where(from_g, gs // G, jnp.where(from_e, es // E, -1)),)
+    return out
 
 
-_retrieve_jit = jax.jit(_retrieve_impl, static_argnames=("R", "count_bias"))
+_retrieve_jit = jax.jit(_retrieve_impl, static_argnames=("R", "count_bias", "with_source"))
 
 
 def _check_budget(R, count_bias):
@@ -202,19 +205,22 @@ def _check_budget(R, count_bias):
         raise TypeError(f"count_bias must be a bool, got {type(count_bias).__name__}")
 
 
-def retrieve_slots(store: VoxelStore, slots: jax.Array, slots_ok: jax.Array, R: int, *, count_bias: bool = True):
+def retrieve_slots(store: VoxelStore, slots: jax.Array, slots_ok: jax.Array, R: int, *, count_bias: bool = True,
+                   with_source: bool = False):
     """Batched store: gathers the G u E entries of the listed slots (`neighbor_slots`) into R slots per
     (layer, head). Only the listed voxels are read: the cost follows S, not the capacity V.
 
     slots [B, S] int32 (ascending; ties in the ranking go to the earlier list position), slots_ok [B, S].
-    Returns k, v [B, L, H, R, D], bias [B, L, H, R], valid [B, L, H, R], n_retrieved [B] (see `retrieve`).
+    Returns k, v [B, L, H, R, D], bias [B, L, H, R], valid [B, L, H, R], n_retrieved [B] (see `retrieve`), and
+    with `with_source=True` also source [B, L, H, R] int32: the store slot of each entry (-1: padding).
     """
     check_store(store)
     B = store.codes.shape[0]
     _check_array("slots", slots, (B, None), "int")
     _check_array("slots_ok", slots_ok, (B, slots.shape[1]), "bool")
     _check_budget(R, count_bias)
-    return _retrieve_jit(store, slots.astype(jnp.int32), slots_ok, R=int(R), count_bias=count_bias)
+    return _retrieve_jit(store, slots.astype(jnp.int32), slots_ok, R=int(R), count_bias=count_bias,
+                         with_source=bool(with_source))
 
 
 def retrieve(

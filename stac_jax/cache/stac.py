@@ -16,7 +16,9 @@ One update, for B streams and all layers at once, after the chunk's forward pass
   4. anchors  Top-K by score among (old anchors ∪ leaving tokens), per (layer, head); the rest are evicted;
   5. merge    evicted tokens whose voxel is still in the store are merged into it (Algorithm 1); others are dropped;
   6. retrieve the voxels near the chunk's points (radius × voxel size) give up to R tokens for the NEXT step,
-              with bias log n for merged representatives.
+              with bias log n for merged representatives. Stat `revisit_tokens`: how many of them come from
+              voxels first observed more than `revisit_frames` frames before the chunk's first frame
+              (`first_seen`, the frame each voxel slot's current voxel was first observed in).
 
 Steps 1, 3, 4 run per stream under `vmap` (no loops); 2, 5, 6 take the batch natively (voxel.py, retrieval.py).
 """
@@ -46,6 +48,8 @@ class StacState(NamedTuple):
     anc_code: jnp.ndarray  # [B, L, H, K] its voxel's code
     store: voxel.VoxelStore | None  # leading B on every leaf; None without the spatial cache
     rng: jnp.ndarray  # [B, 2] PRNG keys (random selection ablation)
+    first_seen: jnp.ndarray | None = None  # [B, V] frame each slot's voxel was first observed (-1: never); None
+    # without the spatial cache. Beside the store (not in it): set when a slot takes a new voxel
 
 
 class _Temporal(NamedTuple):
@@ -136,6 +140,7 @@ class StacPolicy:
             anc_slot=none((b, m.depth, m.num_heads, k)), anc_code=none((b, m.depth, m.num_heads, k)),
             store=store,
             rng=jax.random.split(jax.random.PRNGKey(o.seed), b),
+            first_seen=None if store is None else none((b, self.voxel_slots())),
         )
         return StreamCache(agg, cam, jnp.zeros((b,), jnp.int32), extra)
 
@@ -161,13 +166,15 @@ class StacPolicy:
         tok_xyz = jnp.concatenate([jnp.zeros((b, t, n_special, 3), pts.dtype), pts], axis=2).reshape(b, n, 3)
         tok_ok = jnp.concatenate([jnp.zeros((b, t, n_special), bool), conf > o.conf_threshold], axis=2)
         tok_ok = (tok_ok & frame_valid[:, :, None]).reshape(b, n)
-        store = ext.store
+        store, first_seen = ext.store, ext.first_seen
         tok_slot = tok_code = jnp.full((b, n), -1, jnp.int32)
         if store is not None:
             ijk, tok_code, has = jax.vmap(voxel._voxelize, in_axes=(0, 0, None))(
                 tok_xyz, tok_ok, jnp.float32(o.voxel_size))
+            held_before = store.slot_code
             store, tok_slot = voxel.assign_slots(store, tok_code, has, valid=tok_ok, now=now, when_full=o.when_full)
             tok_code = jnp.where(tok_slot >= 0, tok_code, -1)
+            first_seen = mark_first_seen(first_seen, held_before, store.slot_code, tok_slot, frame_idx, p)
 
         tmp = jax.vmap(self._temporal_one, in_axes=(1, 1, 1, 0, 1, 1, 1, 0, 0, 0, 0, 0),
                        out_axes=_Temporal(1, 1, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0))(
@@ -179,7 +186,9 @@ class StacPolicy:
         stats = {"anchors": per_lh(tmp.valid[..., p + s * p:ct]), "evicted_tokens": per_lh(jnp.isfinite(tmp.ev_score))}
         if store is not None:
             store, retrieved, n_ret, overflow = self._spatial(store, tmp, ijk, has, stream_ok, now, r)
-            rk, rv, rbias = retrieved
+            rk, rv, rbias, source = retrieved
+            first = jnp.min(jnp.where(frame_valid, frame_idx, jnp.iinfo(jnp.int32).max), axis=1)  # [B]
+            n_revisit = count_revisits(first_seen, source, first - o.revisit_frames)
             old = lambda x: x[:, :, ct:]  # noqa: E731
             keep = stream_ok[None, :, None, None, None]
             kc = kc.at[:, :, ct:].set(jnp.where(keep, jnp.moveaxis(rk, 3, 2).swapaxes(0, 1), old(kc)))
@@ -187,14 +196,16 @@ class StacPolicy:
             rbias = jnp.where(stream_ok[:, None, None, None], rbias,
                               jnp.swapaxes(cache.agg.bias[..., ct:], 0, 1))  # [B, L, H, R]
             new_bias = jnp.concatenate([new_bias, rbias], axis=-1)
-            stats.update(retrieved_tokens=n_ret // lh, active_voxels=voxel.active_voxels(store),
+            stats.update(retrieved_tokens=n_ret // lh, revisit_tokens=n_revisit // lh,
+                         active_voxels=voxel.active_voxels(store),
                          merged_entries=store.n_g, buffered_entries=store.n_e, dropped_tokens=store.dropped,
                          evicted_voxels=store.evicted, retrieval_overflow=overflow)
         stats["cached_temporal"] = per_lh(tmp.valid)
         slots = jnp.where(frame_valid, fr.frame_slot(frame_idx, o.camera_frames), cache.cam.bias.shape[-1])
         # slots [B, T] are out of range for invalid frames: their writes drop (no vmap: no whole-cache transposes)
         cam = fr.write_camera(cache.cam, out.cam_k, out.cam_v, slots, self.shared)
-        ext = StacState(tmp.scores, tmp.win_slot, tmp.win_code, tmp.anc_slot, tmp.anc_code, store, tmp.rng)
+        ext = StacState(tmp.scores, tmp.win_slot, tmp.win_code, tmp.anc_slot, tmp.anc_code, store, tmp.rng,
+                        first_seen)
         agg = fr.KVSlots(kc, vc, jnp.swapaxes(new_bias, 0, 1))
         return cache._replace(agg=agg, cam=cam, extra=ext), stats
 
@@ -214,9 +225,10 @@ class StacPolicy:
         s_max = min(o.retrieval_voxels, store.codes.shape[1], n_query)
         slots, slots_ok, overflow = retrieval.neighbor_slots(store, ijk, has, o.retrieval_radius, s_max)
         store = voxel.touch(store, slots, slots_ok, now)
-        rk, rv, rbias, rok, n_ret = retrieval.retrieve_slots(store, slots, slots_ok, r, count_bias=o.count_bias)
+        rk, rv, rbias, rok, n_ret, source = retrieval.retrieve_slots(store, slots, slots_ok, r,
+                                                                     count_bias=o.count_bias, with_source=True)
         rbias = jnp.where(rok, rbias, NEG_INF)
-        return store, (rk, rv, rbias), n_ret, overflow
+        return store, (rk, rv, rbias, source), n_ret, overflow
 
     def _temporal_one(self, kc, vc, bias, ext: StacState, k_new, v_new, colsum, frame_idx, frame_valid, ok,
                       tok_slot, tok_code) -> _Temporal:
@@ -324,6 +336,27 @@ class StacPolicy:
         out["kv_bytes_allocated"] = runtime + out["voxel_bytes_allocated"]
         out["device_bytes"] = cache_device_bytes(cache) // int(cache.frames_seen.shape[0])  # this stream's share
         return out
+
+
+def mark_first_seen(first_seen, code_before, code_after, tok_slot, frame_idx, p: int):
+    """first_seen [B, V] after `assign_slots`: a slot whose code changed took a new voxel in this call and gets the
+    earliest frame of the tokens placed in it; the other slots keep theirs. code_before/after [B, V] (the store's
+    `slot_code`), tok_slot [B, N] (-1: no voxel), frame_idx [B, T] with N = T * p."""
+    b, v = first_seen.shape
+    tok_frame = jnp.repeat(frame_idx.astype(jnp.int32), p, axis=1)  # [B, N]
+    bi = jnp.arange(b)[:, None]
+    earliest = jnp.full((b, v), jnp.iinfo(jnp.int32).max, jnp.int32).at[
+        bi, jnp.where(tok_slot >= 0, tok_slot, v)].min(tok_frame, mode="drop")
+    return jnp.where((code_after != code_before) & (code_after >= 0), earliest, first_seen)
+
+
+def count_revisits(first_seen, source, before) -> jnp.ndarray:
+    """[B] int32: retrieved entries (source [B, L, H, R] store slots, -1 padding) whose voxel was first observed
+    before frame `before` [B], summed over layers and heads."""
+    b = source.shape[0]
+    seen = jnp.take_along_axis(first_seen, jnp.clip(source, 0, None).reshape(b, -1), axis=1).reshape(source.shape)
+    old = (source >= 0) & (seen < before.reshape((b,) + (1,) * (source.ndim - 1)))
+    return jnp.sum(old, axis=tuple(range(1, source.ndim)), dtype=jnp.int32)
 
 
 def cache_device_bytes(cache) -> int:
