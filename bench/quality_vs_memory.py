@@ -3,6 +3,8 @@
     PYTHONPATH=. python bench/quality_vs_memory.py --checkpoint runs/small/final            # all policies
     PYTHONPATH=. python bench/quality_vs_memory.py --checkpoint CKPT --frames 40 --scenes 1 --policies stac,full
     PYTHONPATH=. python bench/quality_vs_memory.py --checkpoint CKPT --resume --write-results   # finish a run
+    PYTHONPATH=. python bench/quality_vs_memory.py --checkpoint CKPT --stac-option conf_threshold=1.5 \
+        --out /tmp/q.json --png /tmp/q.png                   # a diagnostic: every STAC policy with one option changed
 
 Streams. `--scenes` held-out scenes of the training generator (`stac_jax.eval.synthetic.training`, seeds from
 `--scene-seed`, default the first held-out seed 10**6): its room, boxes, texture, field of view and photometric
@@ -20,6 +22,8 @@ Policies (`--policies`, comma-separated, default all), run in this order:
                     --window-eq N)
   stac_no_anchors   use_anchors=False (AC)      stac_no_spatial  use_spatial=False (SC)
   stac_no_count_bias  count_bias=False (CB)     stac_chunk1      chunk_size=1 (CO)
+  stac_gate_off     conf_threshold=1.0 (every token gets a voxel; a diagnostic of the confidence gate, not a
+                    tuned setting: the trained model's confidences may never reach the authors' 2.0)
 
 Metrics (the project's eval code, stac_jax/eval): Acc / Comp / NC (`recon_metrics`: median shift + scale, ICP,
 on every `--recon-frame-stride`-th frame and every `--recon-pixel-stride`-th pixel, the same for every policy, to
@@ -38,6 +42,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import enum
 import json
 import math
 import os
@@ -84,7 +89,8 @@ class Policy:
     window: int = 0
     stac: tuple = ()  # StacOptions overrides
 
-    def cache_config(self, frames: int, window_eq: int | None = None, revisit_frames: int = 30):
+    def cache_config(self, frames: int, window_eq: int | None = None, revisit_frames: int = 30,
+                     stac_options: dict | None = None):
         if self.kind == "full":
             return stac_jax.CacheConfig.full(max_frames=frames)
         if self.kind == "window":
@@ -93,7 +99,7 @@ class Policy:
             if window_eq is None:
                 raise ValueError("window_eq needs STAC's total memory: run the stac policy first or give --window-eq")
             return stac_jax.CacheConfig.window(window_eq)
-        return stac_jax.CacheConfig.stac(**dict(self.stac), revisit_frames=revisit_frames)
+        return stac_jax.CacheConfig.stac(**{**(stac_options or {}), **dict(self.stac)}, revisit_frames=revisit_frames)
 
 
 POLICIES = (
@@ -105,8 +111,27 @@ POLICIES = (
     Policy("stac_no_spatial", "STAC w/o SC", "stac", stac=(("use_spatial", False),)),
     Policy("stac_no_count_bias", "STAC w/o CB", "stac", stac=(("count_bias", False),)),
     Policy("stac_chunk1", "STAC w/o CO (chunk 1)", "stac", stac=(("chunk_size", 1),)),
+    # diagnostic, not a tuned default: confidences are >= 1 (1 + exp), so 1.0 lets every token into the voxels
+    Policy("stac_gate_off", "STAC, conf gate off (diagnostic)", "stac", stac=(("conf_threshold", 1.0),)),
 )
 BY_NAME = {p.name: p for p in POLICIES}
+
+
+def parse_stac_option(text: str) -> tuple[str, object]:
+    """`name=value` for a StacOptions field, the value converted to the field's type (enums by their value)."""
+    name, sep, value = text.partition("=")
+    fields = {f.name: f for f in dataclasses.fields(StacOptions)}
+    if not sep or name not in fields or name in ("revisit_frames",):
+        raise argparse.ArgumentTypeError(f"expected NAME=VALUE with NAME a StacOptions field, got {text!r}")
+    default = getattr(StacOptions(), name)
+    try:
+        if isinstance(default, bool):
+            if value.lower() not in ("true", "false", "1", "0"):
+                raise ValueError(value)
+            return name, value.lower() in ("true", "1")
+        return name, value if isinstance(default, enum.Enum) else type(default)(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"bad value for {name}: {value!r}") from None
 
 
 def parse_policies(text: str) -> list[Policy]:
@@ -245,7 +270,7 @@ def memory_and_revisits(log: list[dict], chunk: int) -> dict:
 
 
 def run_one(model, stream: LongStream, policy: Policy, window_eq: int | None, args) -> dict:
-    cache = policy.cache_config(len(stream.frames), window_eq, args.revisit_frames)
+    cache = policy.cache_config(len(stream.frames), window_eq, args.revisit_frames, args.stac_option)
     chunk = cache.default_chunk_size()
     log: list[dict] = []
     confs: list[np.ndarray] = []
@@ -274,6 +299,7 @@ def diagnostics(log: list[dict], conf: np.ndarray, depth: np.ndarray, opts, patc
     depth = float(np.median(depth))
     out = dict(conf_threshold=opts.conf_threshold,
                conf_pass_fraction=float(np.mean(np.asarray(centre_conf) > opts.conf_threshold)),
+               conf_quantiles={f"p{q}": float(np.quantile(np.asarray(centre_conf), q / 100)) for q in (10, 50, 90, 99)},
                median_depth_model_units=depth, voxel_size=opts.voxel_size,
                median_depth_in_voxels=depth / opts.voxel_size,
                retrieval_radius_model_units=opts.retrieval_radius * opts.voxel_size)
@@ -308,10 +334,18 @@ def summarise(runs: dict) -> dict:
     return out
 
 
-def ratios(summary: dict) -> dict:
-    """The issue's targets as numbers: STAC Acc vs full (within 15%?), vs window8; STAC total KV / full KV."""
+def ratios(summary: dict, runs: dict | None = None) -> dict:
+    """The issue's targets as numbers: STAC Acc vs full (within 15%?), vs window8; STAC total KV / full KV; the Acc
+    ratios also per scene (how consistent a small difference is)."""
     st, full, w8, weq = (summary.get(n) for n in ("stac", FULL_NAME, "window8", "window_eq"))
     out = {}
+    runs = runs or {}
+    for other in (FULL_NAME, "window8", "window_eq"):
+        both = sorted(set(runs.get("stac", {})) & set(runs.get(other, {})))
+        if both:
+            out[f"stac_acc_over_{other}_per_scene"] = [runs["stac"][k]["acc"] / runs[other][k]["acc"] for k in both]
+    if st:
+        out["stac_voxel_store_empty"] = bool(st["voxel_bytes_last"] == 0)
     if st and full:
         out["stac_acc_over_full"] = st["acc"] / full["acc"]
         out["stac_acc_within_15pct_of_full"] = bool(st["acc"] <= 1.15 * full["acc"])
@@ -338,7 +372,8 @@ def markdown(summary: dict, meta: dict) -> str:
     mb = float(1 << 20)
     lines = [f"**Quality under compression: {meta['scenes']} held-out scene(s), {meta['frames']} frames, "
              f"{meta['loops']} loops ({meta['step_deg']:.1f}°/frame), {meta['height']}x{meta['width']}, "
-             f"checkpoint `{meta['checkpoint']}`**", "",
+             f"checkpoint `{meta['checkpoint']}`"
+             + (f", STAC options {meta['stac_options']}" if meta.get("stac_options") else "") + "**", "",
              "| " + " | ".join(head) + " |", "|" + "|".join(["---"] + [":---:"] * (len(head) - 1)) + "|"]
     for p in POLICIES:
         s = summary.get(p.name)
@@ -380,7 +415,11 @@ def revisit_table(summary: dict, runs: dict) -> str:
             f"{s[k]:.3f}" for k in ("depth_abs_rel_first_loop", "depth_abs_rel_later_loops",
                                     "position_error_first_loop", "position_error_later_loops")]
         row.append(f"{s['revisit_tokens']} / {s['retrieved_tokens']}" if "revisit_tokens" in s else "–")
-        row += [f"{100 * diag('conf_pass_fraction'):.0f}%", f"{diag('median_depth_in_voxels'):.0f}"]
+        gate = f"{100 * diag('conf_pass_fraction'):.0f}%"
+        if all("conf_quantiles" in r["diagnostics"] for r in rs):
+            q = lambda k: float(np.mean([r["diagnostics"]["conf_quantiles"][k] for r in rs]))  # noqa: E731
+            gate += f" (conf p50 {q('p50'):.2f}, p99 {q('p99'):.2f})"
+        row += [gate, f"{diag('median_depth_in_voxels'):.0f}"]
         if "active_voxels_max" in rs[0]["diagnostics"]:
             row += [f"{diag('active_voxels_max'):.0f}", f"{diag('retrieval_overflow_max'):.0f}"]
         else:
@@ -395,16 +434,21 @@ def revisit_table(summary: dict, runs: dict) -> str:
 
 def ratio_lines(r: dict, meta: dict) -> str:
     out = []
+    per = lambda k: (" (per scene: " + ", ".join(f"{x:.3f}" for x in r[k]) + ")") if k in r else ""  # noqa: E731
     if "stac_acc_over_full" in r:
-        out.append(f"- STAC Acc / full Acc = {r['stac_acc_over_full']:.3f} (target ≤ 1.15: "
-                   f"{'met' if r['stac_acc_within_15pct_of_full'] else 'NOT met'})")
+        out.append(f"- STAC Acc / full Acc = {r['stac_acc_over_full']:.3f}{per('stac_acc_over_full_per_scene')} "
+                   f"(target ≤ 1.15: {'met' if r['stac_acc_within_15pct_of_full'] else 'NOT met'})")
         out.append(f"- STAC total KV / full KV at frame {meta['frames']} = {r['stac_total_kv_over_full_last']:.3f} "
                    f"(target ≤ 0.15: {'met' if r['stac_total_kv_le_15pct_of_full'] else 'NOT met'})")
     if "stac_acc_over_window8" in r:
-        out.append(f"- STAC Acc / W8 Acc = {r['stac_acc_over_window8']:.3f} (target < 1: "
-                   f"{'met' if r['stac_better_than_window8'] else 'NOT met'})")
+        out.append(f"- STAC Acc / W8 Acc = {r['stac_acc_over_window8']:.3f}{per('stac_acc_over_window8_per_scene')} "
+                   f"(target < 1: {'met' if r['stac_better_than_window8'] else 'NOT met'})")
     if "stac_acc_over_window_eq" in r:
-        out.append(f"- STAC Acc / W(eq. total, W{meta.get('window_eq')}) Acc = {r['stac_acc_over_window_eq']:.3f}")
+        out.append(f"- STAC Acc / W(eq. total, W{meta.get('window_eq')}) Acc = {r['stac_acc_over_window_eq']:.3f}"
+                   f"{per('stac_acc_over_window_eq_per_scene')}")
+    if r.get("stac_voxel_store_empty"):
+        out.append("- STAC's voxel store stayed EMPTY (no token passed the confidence gate, see the Revisits table): "
+                   "STAC ran as frame 0 + window + anchors, and its spatial cache was not tested")
     return "\n".join(out) + ("\n" if out else "")
 
 
@@ -436,15 +480,16 @@ def plot(runs: dict, path: str, smooth: int = 9) -> None:
             continue
         rs = list(by_scene.values())
         label = row_label(p, rs[0]["label"], rs[0]["window"])
+        colour = plt.get_cmap("tab10")(POLICIES.index(p) % 10)
         for ax, key in zip(axes[:2], ("depth_abs_rel", "position_error")):
             y = np.mean([r["per_frame"][key] for r in rs], axis=0)
             k = min(smooth, len(y))
             ys = np.convolve(y, np.ones(k) / k, mode="valid")
-            ax.plot(np.arange(len(ys)) + k // 2, ys, label=label, lw=1.2)
+            ax.plot(np.arange(len(ys)) + k // 2, ys, label=label, lw=1.2, color=colour)
         if "revisit_per_step" in rs[0]:
             chunk = rs[0]["chunk"]
             rev = np.mean([r["revisit_per_step"] for r in rs], axis=0)
-            axes[2].plot(np.arange(len(rev)) * chunk + chunk - 1, rev / chunk, label=label, lw=1.0)
+            axes[2].plot(np.arange(len(rev)) * chunk + chunk - 1, rev / chunk, label=label, lw=1.0, color=colour)
     axes[0].set_ylabel(f"depth AbsRel per frame\n(moving mean of {smooth})")
     axes[1].set_ylabel("camera position error (m)\nafter Sim(3)")
     axes[2].set_ylabel("revisit tokens retrieved\nper frame (per layer, head)")
@@ -488,7 +533,7 @@ def run_config(args) -> dict:
     return dict(checkpoint=os.path.abspath(args.checkpoint), frames=args.frames, loops=args.loops,
                 height=args.height, width=args.width, scene_seed=args.scene_seed, dtype=args.dtype,
                 recon_frame_stride=args.recon_frame_stride, recon_pixel_stride=args.recon_pixel_stride,
-                revisit_frames=args.revisit_frames)
+                revisit_frames=args.revisit_frames, **({"stac_options": args.stac_option} if args.stac_option else {}))
 
 
 def main(argv=None) -> dict:
@@ -532,7 +577,7 @@ def main(argv=None) -> dict:
         runs.setdefault(policy.name, {})[str(seed)] = res
         per_frame_cost.append(res["wall_s"] / res["frames"])
         results["summary"] = summarise(runs)
-        results["ratios"] = ratios(results["summary"])
+        results["ratios"] = ratios(results["summary"], runs)
         results["window_eq_size"] = equal_total_window(runs, frame_bytes)
         save_json(args.out, results)
         left = len(todo) - i - 1
@@ -548,7 +593,7 @@ def main(argv=None) -> dict:
     meta = dict(cfg, scenes=len(seeds), step_deg=step_deg,
                 window_eq=results.get("window_eq", {}).get("size", results["window_eq_size"]))
     table = markdown(summary, meta)
-    rl = ratio_lines(ratios(summary), meta)
+    rl = ratio_lines(ratios(summary, runs), meta)
     table += "\n" + revisit_table(summary, runs)
     print()
     print(table)
@@ -584,6 +629,9 @@ def parse_args(argv=None):
     ap.add_argument("--recon-pixel-stride", type=int, default=4, help="recon metrics on every n-th pixel row/col")
     ap.add_argument("--revisit-frames", type=int, default=30,
                     help="STAC's revisit stat counts voxels first seen more than this many frames before the chunk")
+    ap.add_argument("--stac-option", type=parse_stac_option, action="append", default=[], metavar="NAME=VALUE",
+                    help="override a StacOptions field in every STAC policy (repeatable; diagnostics, e.g. "
+                         "conf_threshold=1.5); the default is the paper's settings")
     ap.add_argument("--dtype", default="float32", choices=sorted(DTYPES))
     ap.add_argument("--out", default=DEFAULT_JSON)
     ap.add_argument("--png", default=DEFAULT_PNG)
@@ -592,6 +640,7 @@ def parse_args(argv=None):
     ap.add_argument("--machine", default="CPU", help="how the machine was (written with the results)")
     ap.add_argument("--jit-cache", default="/tmp/stac_jax_jit_cache", help="persistent compilation cache ('' off)")
     args = ap.parse_args(argv)
+    args.stac_option = dict(args.stac_option)
     if args.checkpoint is None:
         from stac_jax.cli import DEMO_CHECKPOINT
 

@@ -94,6 +94,7 @@ def test_quality_bench_end_to_end(micro_checkpoint, tmp_path):
     assert "**Revisits" in qvm.revisit_table(saved["summary"], saved["runs"])
     diag = saved["runs"]["stac"][seed]["diagnostics"]
     assert 0 <= diag["conf_pass_fraction"] <= 1 and diag["median_depth_model_units"] > 0
+    assert diag["conf_quantiles"]["p10"] <= diag["conf_quantiles"]["p50"] <= diag["conf_quantiles"]["p99"]
     assert math.isfinite(saved["runs"]["stac"][seed]["depth_abs_rel_later_loops"])
 
 
@@ -115,5 +116,13 @@ def test_bad_arguments_are_refused():
         qvm.parse_args(["--policies", "stac,lru"])
     with pytest.raises(SystemExit, match="multiples of 14"):
         qvm.parse_args(["--height", "100"])
+    with pytest.raises(SystemExit):
+        qvm.parse_args(["--stac-option", "conf_threshold"])
+    with pytest.raises(SystemExit):
+        qvm.parse_args(["--stac-option", "use_anchors=maybe"])
+    args = qvm.parse_args(["--stac-option", "conf_threshold=1.5", "--stac-option", "use_spatial=false"])
+    assert args.stac_option == {"conf_threshold": 1.5, "use_spatial": False}
+    chunk1 = qvm.BY_NAME["stac_chunk1"].cache_config(10, None, 30, {"conf_threshold": 1.5, "chunk_size": 2})
+    assert chunk1.stac_options.conf_threshold == 1.5 and chunk1.stac_options.chunk_size == 1  # the ablation wins
     with pytest.raises(ValueError, match="training split"):
         qvm.make_long_stream(5, 4, 28, 28, 1.0)
