@@ -14,7 +14,7 @@ import pytest
 
 from pallas_kernels import biased_attention, biased_attention_reference
 from stac_jax.attention import AttentionImpl, context_attention
-from stac_jax.context_attention import CacheView, filled_length, key_block_size, xla_context_attention
+from stac_jax.context_attention import CacheView, KVLayout, filled_length, key_block_size, xla_context_attention
 
 B, T, H, D, C, L = 2, 6, 3, 16, 45, 2
 TOL = 1e-5
@@ -54,6 +54,43 @@ def test_xla_matches_dense_reference(filled, block, hole):
     k, v, bias = ctx._replace(layer=1).layer_arrays()
     got = xla_context_attention(q, own, CacheView(k, v, bias), key_block=block)
     assert float(jnp.abs(got - reference(q, own, ctx, 1)).max()) <= TOL
+
+
+def head_major(ctx: CacheView) -> CacheView:
+    """The same cache with k, v stored [L, B, H, C, D]."""
+    return ctx._replace(k=jnp.swapaxes(ctx.k, 2, 3), v=jnp.swapaxes(ctx.v, 2, 3), layout=KVLayout.HEAD_MAJOR)
+
+
+@pytest.mark.parametrize("filled,block,hole", [(5, 8, None), (16, 8, None), (30, 16, 3), (44, 16, None),
+                                               (45, 45, None), (20, None, 7)])
+def test_head_major_cache_matches_dense_reference(filled, block, hole):
+    q, own, ctx = make(filled, hole=hole)
+    hm = head_major(ctx)
+    run = jax.jit(lambda layer: xla_context_attention(q, own, hm._replace(layer=layer), key_block=block))
+    for layer in range(L):
+        err = float(jnp.abs(run(layer) - reference(q, own, ctx, layer)).max())
+        assert err <= TOL, (layer, err)
+    # one layer's arrays, and layer_arrays() hands back the token-major [B, C, H, D] arrays
+    k, v, bias = hm._replace(layer=1).layer_arrays()
+    np.testing.assert_array_equal(np.asarray(k), np.asarray(ctx.k[1]))
+    np.testing.assert_array_equal(np.asarray(v), np.asarray(ctx.v[1]))
+    one = CacheView(jnp.swapaxes(k, 1, 2), jnp.swapaxes(v, 1, 2), bias, layout=KVLayout.HEAD_MAJOR)
+    got = xla_context_attention(q, own, one, key_block=block)
+    assert float(jnp.abs(got - reference(q, own, ctx, 1)).max()) <= TOL
+
+
+def test_head_major_blocks_past_the_filled_length_are_never_read():
+    filled, block = 17, 8
+    q, own, ctx = make(filled, poison_from=24)
+    got = jax.jit(lambda: xla_context_attention(q, own, head_major(ctx)._replace(layer=0), key_block=block))()
+    assert np.isfinite(np.asarray(got)).all()
+    assert float(jnp.abs(got - reference(q, own, ctx, 0)).max()) <= TOL
+
+
+def test_a_bad_layout_is_refused():
+    q, own, ctx = make(5)
+    with pytest.raises(TypeError, match="KVLayout"):
+        xla_context_attention(q, own, ctx._replace(layout="head_major"))
 
 
 @pytest.mark.parametrize("filled", [5, 17, 24])
