@@ -195,7 +195,7 @@ def prefill_jax(runner: JaxRunner, f: int, p: int, seed: int) -> None:
     cache = s.cache
     agg, cam = cache.agg, cache.cam
     kk, kv = jax.random.split(jax.random.PRNGKey(seed))
-    filled = jnp.arange(agg.k.shape[2]) < f * p
+    filled = jnp.arange(agg.bias.shape[-1]) < f * p  # bias [L, B, H, C] (k, v: head-major [L, B, H, C, D])
     agg = agg._replace(k=jax.random.normal(kk, agg.k.shape, agg.k.dtype), v=jax.random.normal(kv, agg.v.shape, agg.v.dtype),
                        bias=jnp.where(filled, 0.0, -jnp.inf).astype(agg.bias.dtype) + jnp.zeros_like(agg.bias))
     cam = cam._replace(bias=jnp.where(jnp.arange(cam.bias.shape[-1]) < f, 0.0, -jnp.inf).astype(cam.bias.dtype)

@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 
-FORMAT = 1
+FORMAT = 2  # 2: the full and window caches' K, V head-major [L, B, H, C, D] (cache/frames.py)
 _FINGERPRINTS: dict = {}  # id(params) -> fingerprint
 
 

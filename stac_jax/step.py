@@ -86,6 +86,7 @@ class FramePolicy:
     """`full` and `window`: every token of a cached frame is kept; frames map to slots (cache/frames.py)."""
 
     needs_colsum = False
+    kv_layout = fr.KVLayout.HEAD_MAJOR  # [L, B, H, C, D]: key blocks of every head read without transposes
 
     def __init__(self, model_cfg: ModelConfig, cache_cfg: CacheConfig, camera_mode: CameraCacheMode, dtype):
         self.m = model_cfg
@@ -109,7 +110,8 @@ class FramePolicy:
     def init(self, shape: StreamShape) -> StreamCache:
         m = self.m
         p = m.tokens_per_frame(shape.height, shape.width)
-        agg = fr.init_kv_slots(m.depth, shape.batch, self.slots, p, m.num_heads, m.head_dim, self.dtype)
+        agg = fr.init_kv_slots(m.depth, shape.batch, self.slots, p, m.num_heads, m.head_dim, self.dtype,
+                               self.kv_layout)
         it = 1 if self.shared else m.cam_iterations
         per_frame = m.cam_iterations if self.shared else 1
         cam = fr.init_camera_slots(it, m.cam_trunk_depth, shape.batch, self.slots * per_frame, m.cam_heads,
@@ -123,13 +125,13 @@ class FramePolicy:
         per_token = m.depth * m.num_heads * m.head_dim * 2 * jnp.dtype(self.dtype).itemsize
         held = int(stats["cached_tokens"]) * per_token
         return {"kv_bytes": held, "kv_bytes_total": held,
-                "kv_bytes_allocated": int(cache.agg.k.shape[2]) * per_token}
+                "kv_bytes_allocated": int(cache.agg.bias.shape[-1]) * per_token}
 
     def update(self, cache: StreamCache, out, frame_idx, frame_valid, shape: StreamShape):
         """frame_idx [B, T] int32, frame_valid [B, T] bool: invalid frames write nothing."""
         p = self.m.tokens_per_frame(shape.height, shape.width)
         slots = fr.frame_slot(frame_idx, self.window)  # [B, T]
-        agg = fr.write_frames(cache.agg, out.agg_k, out.agg_v, slots, p, frame_valid)
+        agg = fr.write_frames(cache.agg, out.agg_k, out.agg_v, slots, p, frame_valid, self.kv_layout)
         cam = fr.write_camera(cache.cam, out.cam_k, out.cam_v, slots, self.shared, frame_valid)
         cached = jnp.sum(jnp.isfinite(agg.bias[0, :, 0]), axis=-1).astype(jnp.int32)  # [B] per (layer, head)
         return cache._replace(agg=agg, cam=cam), {"cached_tokens": cached}
@@ -171,7 +173,8 @@ def run_step(spec: StreamSpec, policy, params, cache: StreamCache, frames, frame
         raise ValueError(f"frame_valid must be [B, T] = {(b, t)}, got {tuple(frame_valid.shape)}")
     frame_valid = frame_valid.astype(bool)
     frame_idx = cache.frames_seen[:, None] + jnp.arange(t, dtype=jnp.int32)  # [B, T]
-    model = CausalVGGT(spec.model, DTYPES[spec.dtype], spec.camera_mode is CameraCacheMode.SHARED, spec.attention)
+    model = CausalVGGT(spec.model, DTYPES[spec.dtype], spec.camera_mode is CameraCacheMode.SHARED, spec.attention,
+                       getattr(policy, "kv_layout", fr.KVLayout.TOKEN_MAJOR))
     out = model.apply({"params": params}, frames, frame_idx == 0,
                       GlobalContext(cache.agg.k, cache.agg.v, cache.agg.bias),
                       CameraContext(cache.cam.k, cache.cam.v, cache.cam.bias),

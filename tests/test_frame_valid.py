@@ -31,8 +31,8 @@ def test_invalid_frames_are_masked_out(s3r_model, s3r_ref, camera):
     hh, ww = frames.shape[1:3]
     p = cfg.tokens_per_frame(hh, ww)
     shared = camera is CameraCacheMode.SHARED
-    model = CausalVGGT(cfg, jnp.float32, shared)
     policy = make_policy(cfg, CacheConfig.full(8), camera, jnp.float32)
+    model = CausalVGGT(cfg, jnp.float32, shared, kv_layout=policy.kv_layout)  # the full cache is head-major
     cache = policy.init(StreamShape(1, 1, hh, ww))
 
     @functools.partial(jax.jit, static_argnames=("valid_n",))
@@ -48,7 +48,8 @@ def test_invalid_frames_are_masked_out(s3r_model, s3r_ref, camera):
     first = model.apply({"params": s3r_model.params}, frames[None, :1], jnp.ones((1, 1), bool),
                         GlobalContext(*cache.agg), CameraContext(*cache.cam))
     slots = jnp.zeros((1,), jnp.int32)
-    cache = cache._replace(agg=fr.write_frames(cache.agg, first.agg_k, first.agg_v, slots, p),
+    cache = cache._replace(agg=fr.write_frames(cache.agg, first.agg_k, first.agg_v, slots, p,
+                                               layout=policy.kv_layout),
                            cam=fr.write_camera(cache.cam, first.cam_k, first.cam_v, slots, shared))
 
     short = jax.tree.map(np.asarray, run(cache, frames[None, 1:3]))
@@ -64,7 +65,7 @@ def test_invalid_frames_are_masked_out(s3r_model, s3r_ref, camera):
         assert np.abs(got - want).max() <= TOL, field
     got, want = padded.cam_k[:, :, :, :2], short.cam_k
     assert np.abs(got - want).max() <= TOL
-    c = cache.agg.k.shape[2]
+    c = cache.agg.bias.shape[-1]
     cs_pad, cs_short = padded.agg_colsum, short.agg_colsum  # [L, B, H, C + S*P]
     np.testing.assert_allclose(cs_pad[..., : c + 2 * p], cs_short, atol=TOL * 10, rtol=0)
     assert np.all(cs_pad[..., c + 2 * p:] == 0.0)  # invalid keys get no attention

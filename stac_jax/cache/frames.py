@@ -4,6 +4,11 @@ A cache of `slots` frame slots: `full` maps frame f to slot f; `window(n)` keeps
 f ≥ 1 in the ring slot 1 + (f − 1) mod n, so frame 0 plus the last n frames stay cached. Attention order is
 irrelevant (softmax is permutation invariant), so a ring needs no shifting. Every stream of the batch has its own
 slots; frames marked invalid (padding of a partial chunk, a finished stream) write nothing.
+
+The aggregator cache's keys and values are stored head-major, [L, B, H, C, D], by the `full` and `window`
+policies (each head's keys contiguous: the blocked cache attention reads a key block of every head as one strided
+copy, no per-block transpose; context_attention.py); `KVLayout.TOKEN_MAJOR` ([L, B, C, H, D], the model's own
+[B, N, H, D] order) is what STAC's cache keeps. The bias is [L, B, H, C] in both.
 """
 from __future__ import annotations
 
@@ -11,14 +16,16 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
+from stac_jax.context_attention import KVLayout
+
 NEG_INF = -jnp.inf
 
 
 class KVSlots(NamedTuple):
-    """Aggregator global-attention cache: per layer, `slots * P` token slots."""
+    """Aggregator global-attention cache: per layer, `slots * P` token slots (layout: module docstring)."""
 
-    k: jnp.ndarray  # [L, B, C, H, D]  C = slots * P, keys after qk-norm and RoPE
-    v: jnp.ndarray  # [L, B, C, H, D]
+    k: jnp.ndarray  # [L, B, C, H, D] (HEAD_MAJOR: [L, B, H, C, D])  C = slots * P, keys after qk-norm and RoPE
+    v: jnp.ndarray  # like k
     bias: jnp.ndarray  # [L, B, H, C]  0 = cached token, -inf = empty slot
 
 
@@ -37,9 +44,13 @@ def frame_slot(frame_idx, window: int | None):
     return jnp.where(frame_idx == 0, 0, 1 + (frame_idx - 1) % window)
 
 
-def init_kv_slots(layers, batch, slots, tokens, heads, head_dim, dtype) -> KVSlots:
+def init_kv_slots(layers, batch, slots, tokens, heads, head_dim, dtype,
+                  layout: KVLayout = KVLayout.TOKEN_MAJOR) -> KVSlots:
     c = slots * tokens
-    shape = (layers, batch, c, heads, head_dim)  # separate buffers: the step donates the cache
+    if not isinstance(layout, KVLayout):
+        raise TypeError(f"layout must be a KVLayout, got {layout!r}")
+    hc = (heads, c) if layout is KVLayout.HEAD_MAJOR else (c, heads)
+    shape = (layers, batch) + hc + (head_dim,)  # separate buffers: the step donates the cache
     return KVSlots(jnp.zeros(shape, dtype), jnp.zeros(shape, dtype), jnp.full((layers, batch, heads, c), NEG_INF, jnp.float32))
 
 
@@ -63,16 +74,22 @@ def _entry_index(slots, valid, per_slot: int, capacity: int):
     return idx.reshape(slots.shape[0], -1)
 
 
-def write_frames(cache: KVSlots, k_new, v_new, slots, tokens: int, valid=None) -> KVSlots:
+def write_frames(cache: KVSlots, k_new, v_new, slots, tokens: int, valid=None,
+                 layout: KVLayout = KVLayout.TOKEN_MAJOR) -> KVSlots:
     """Write a chunk's tokens. k_new [L, B, T*P, H, D]; slots [B, T] (or [T]) int32, distinct per stream;
-    valid [B, T] bool: invalid frames write nothing."""
-    b, c = cache.k.shape[1], cache.k.shape[2]
+    valid [B, T] bool: invalid frames write nothing; `layout` is the cache's (init_kv_slots)."""
+    b, c = cache.bias.shape[1], cache.bias.shape[-1]
     slots, valid = per_stream(slots, valid, b)
     idx = _entry_index(slots, valid, tokens, c)  # [B, T*P]
     rows = jnp.arange(b)[:, None]
-    return KVSlots(cache.k.at[:, rows, idx].set(k_new.astype(cache.k.dtype), mode="drop"),
-                   cache.v.at[:, rows, idx].set(v_new.astype(cache.v.dtype), mode="drop"),
-                   cache.bias.at[:, rows, :, idx].set(0.0, mode="drop"))
+    if layout is KVLayout.HEAD_MAJOR:  # x[:, rows, :, idx] indexes as [B, T*P, L, H, D]
+        put = lambda x, new: x.at[:, rows, :, idx].set(  # noqa: E731
+            jnp.moveaxis(new, (1, 2), (0, 1)).astype(x.dtype), mode="drop")
+    elif layout is KVLayout.TOKEN_MAJOR:
+        put = lambda x, new: x.at[:, rows, idx].set(new.astype(x.dtype), mode="drop")  # noqa: E731
+    else:
+        raise TypeError(f"layout must be a KVLayout, got {layout!r}")
+    return KVSlots(put(cache.k, k_new), put(cache.v, v_new), cache.bias.at[:, rows, :, idx].set(0.0, mode="drop"))
 
 
 def write_camera(cache: CameraSlots, k_new, v_new, slots, shared: bool, valid=None) -> CameraSlots:

@@ -15,7 +15,7 @@ from jax import lax
 
 from stac_jax.attention import AttentionImpl
 from stac_jax.config import ModelConfig
-from stac_jax.context_attention import CacheView
+from stac_jax.context_attention import CacheView, KVLayout
 from stac_jax.model.encoder import DinoEncoder, normalize_images
 from stac_jax.model.layers import F32, Block
 
@@ -23,8 +23,8 @@ from stac_jax.model.layers import F32, Block
 class GlobalContext(NamedTuple):
     """What global layer l attends to besides the chunk itself."""
 
-    k: jnp.ndarray  # [L, B, C, H, D] cached keys (post qk-norm + RoPE)
-    v: jnp.ndarray  # [L, B, C, H, D]
+    k: jnp.ndarray  # [L, B, C, H, D] cached keys (post qk-norm + RoPE); [L, B, H, C, D] if head-major
+    v: jnp.ndarray  # like k
     bias: jnp.ndarray  # [L, B, H, C] 0 plain, log n merged, -inf empty
 
 
@@ -54,6 +54,7 @@ class AggregatorLayer(nn.Module):
     shape: tuple  # (B, S)
     keep: tuple  # layer indices whose outputs are kept
     need_colsum: bool = False
+    kv_layout: KVLayout = KVLayout.TOKEN_MAJOR  # of the context's k, v
 
     @nn.compact
     def __call__(self, carry, pos, pos_global, context: GlobalContext, token_valid):
@@ -65,7 +66,7 @@ class AggregatorLayer(nn.Module):
         tokens, _, _ = Block(c, cfg.num_heads, cfg.mlp_ratio, 1e-5, True, cfg.rope_freq, self.dtype,
                              name="frame_blocks")(tokens, pos)
         frame_out = tokens.reshape(b, s, p, c)
-        ctx = CacheView(context.k, context.v, context.bias, i)  # blocks are read straight from [L, ...]
+        ctx = CacheView(context.k, context.v, context.bias, i, self.kv_layout)  # blocks read straight from [L, ...]
         g, (k, v), colsum = Block(c, cfg.num_heads, cfg.mlp_ratio, 1e-5, True, cfg.rope_freq, self.dtype, self.impl,
                                   name="global_blocks")(tokens.reshape(b, s * p, c), pos_global, ctx,
                                                         self.need_colsum, token_valid)
@@ -80,6 +81,7 @@ class Aggregator(nn.Module):
     cfg: ModelConfig
     dtype: jnp.dtype = F32
     impl: AttentionImpl = AttentionImpl.AUTO
+    kv_layout: KVLayout = KVLayout.TOKEN_MAJOR  # of the context's k, v (the cache's, cache/frames.py)
 
     @nn.compact
     def __call__(self, images, is_first, context: GlobalContext, need_colsum: bool = False,
@@ -114,7 +116,8 @@ class Aggregator(nn.Module):
         scan = nn.scan(AggregatorLayer, variable_axes={"params": 0}, split_rngs={"params": True},
                        in_axes=(nn.broadcast,) * 4, length=cfg.depth)
         kept = jnp.zeros((len(keep) + 1, b, s, p, 2 * c), F32)
-        (_, _, kept), (k, v, colsum) = scan(cfg, self.dtype, self.impl, (b, s), keep, need_colsum, name="layers")(
+        (_, _, kept), (k, v, colsum) = scan(cfg, self.dtype, self.impl, (b, s), keep, need_colsum, self.kv_layout,
+                                                  name="layers")(
             (tokens, jnp.zeros((), jnp.int32), kept), pos, pos_global, context, token_valid)
         layers = [None] * cfg.depth
         for j, layer in enumerate(keep):

@@ -12,6 +12,7 @@ import jax.numpy as jnp
 
 from stac_jax.attention import AttentionImpl
 from stac_jax.config import ModelConfig
+from stac_jax.context_attention import KVLayout
 from stac_jax.model.aggregator import Aggregator, GlobalContext
 from stac_jax.model.camera_head import CameraContext, CameraHead
 from stac_jax.model.dpt_head import DPTHead
@@ -38,10 +39,11 @@ class CausalVGGT(nn.Module):
     dtype: jnp.dtype = F32
     shared_camera_cache: bool = False
     attention: AttentionImpl = AttentionImpl.AUTO  # the cache attention: Pallas kernel on GPU, XLA elsewhere
+    kv_layout: KVLayout = KVLayout.TOKEN_MAJOR  # of agg_ctx's k, v (cache/frames.py)
 
     def setup(self):
         cfg = self.cfg
-        self.aggregator = Aggregator(cfg, self.dtype, self.attention)
+        self.aggregator = Aggregator(cfg, self.dtype, self.attention, self.kv_layout)
         self.camera_head = CameraHead(2 * cfg.embed_dim, cfg.cam_heads, cfg.cam_trunk_depth, cfg.cam_iterations,
                                       self.shared_camera_cache, self.attention)
         dpt = dict(features=cfg.dpt_features, out_channels=cfg.dpt_out_channels, layers=cfg.dpt_layers,
