@@ -154,25 +154,12 @@ class StacPolicy:
         ext = cache.extra
         stream_ok = jnp.any(frame_valid, axis=1)  # [B] streams with a valid frame in this chunk
         now = jnp.max(jnp.where(frame_valid, frame_idx, -1), axis=1)  # [B] last valid frame (LRU clock)
-        pts, conf = jax.vmap(lambda a, c: patch_points(a, c, self.m.patch_size))(out.world_points,
-                                                                                 out.world_points_conf)
-        # voxels of the chunk's valid tokens (special tokens and unconfident patches get none)
-        n_special = self.m.patch_start_idx
-        tok_xyz = jnp.concatenate([jnp.zeros((b, t, n_special, 3), pts.dtype), pts], axis=2).reshape(b, n, 3)
-        tok_ok = jnp.concatenate([jnp.zeros((b, t, n_special), bool), conf > o.conf_threshold], axis=2)
-        tok_ok = (tok_ok & frame_valid[:, :, None]).reshape(b, n)
         store = ext.store
         tok_slot = tok_code = jnp.full((b, n), -1, jnp.int32)
         if store is not None:
-            ijk, tok_code, has = jax.vmap(voxel._voxelize, in_axes=(0, 0, None))(
-                tok_xyz, tok_ok, jnp.float32(o.voxel_size))
-            store, tok_slot = voxel.assign_slots(store, tok_code, has, valid=tok_ok, now=now, when_full=o.when_full)
-            tok_code = jnp.where(tok_slot >= 0, tok_code, -1)
+            store, tok_slot, tok_code, ijk, has = self._chunk_voxels(store, out, frame_valid, now)
 
-        tmp = jax.vmap(self._temporal_one, in_axes=(1, 1, 1, 0, 1, 1, 1, 0, 0, 0, 0, 0),
-                       out_axes=_Temporal(1, 1, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0))(
-            cache.agg.k, cache.agg.v, cache.agg.bias, ext, out.agg_k, out.agg_v, out.agg_colsum,
-            frame_idx, frame_valid, stream_ok, tok_slot, tok_code)
+        tmp = self._temporal(cache, out, frame_idx, frame_valid, stream_ok, tok_slot, tok_code)
         kc, vc = tmp.kc, tmp.vc  # [L, B, C, H, D]
         new_bias = jnp.where(tmp.valid, jnp.float32(0.0), jnp.float32(NEG_INF))  # [B, L, H, Ct]
         per_lh = lambda x: jnp.sum(x, axis=tuple(range(1, x.ndim)), dtype=jnp.int32) // lh  # noqa: E731
@@ -198,8 +185,37 @@ class StacPolicy:
         agg = fr.KVSlots(kc, vc, jnp.swapaxes(new_bias, 0, 1))
         return cache._replace(agg=agg, cam=cam, extra=ext), stats
 
+    def _chunk_voxels(self, store, out, frame_valid, now):
+        """Voxels of the chunk's valid patch tokens (special tokens and unconfident patches get none), assigned
+        table slots. Returns (store, slot [B, N], code [B, N] (-1 where no slot), ijk [B, N, 3], has [B, N])."""
+        o = self.o
+        b, t = frame_valid.shape
+        pts, conf = jax.vmap(lambda a, c: patch_points(a, c, self.m.patch_size))(out.world_points,
+                                                                                 out.world_points_conf)
+        n_special = self.m.patch_start_idx
+        n = t * (n_special + pts.shape[2])
+        tok_xyz = jnp.concatenate([jnp.zeros((b, t, n_special, 3), pts.dtype), pts], axis=2).reshape(b, n, 3)
+        tok_ok = jnp.concatenate([jnp.zeros((b, t, n_special), bool), conf > o.conf_threshold], axis=2)
+        tok_ok = (tok_ok & frame_valid[:, :, None]).reshape(b, n)
+        ijk, tok_code, has = jax.vmap(voxel._voxelize, in_axes=(0, 0, None))(
+            tok_xyz, tok_ok, jnp.float32(o.voxel_size))
+        store, tok_slot = voxel.assign_slots(store, tok_code, has, valid=tok_ok, now=now, when_full=o.when_full)
+        return store, tok_slot, jnp.where(tok_slot >= 0, tok_code, -1), ijk, has
+
+    def _temporal(self, cache, out, frame_idx, frame_valid, stream_ok, tok_slot, tok_code) -> _Temporal:
+        """Scores, window ring, anchors and eviction of B streams (kc/vc [L, B, C, H, D], the rest B first)."""
+        return jax.vmap(self._temporal_one, in_axes=(1, 1, 1, 0, 1, 1, 1, 0, 0, 0, 0, 0),
+                        out_axes=_Temporal(1, 1, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0))(
+            cache.agg.k, cache.agg.v, cache.agg.bias, cache.extra, out.agg_k, out.agg_v, out.agg_colsum,
+            frame_idx, frame_valid, stream_ok, tok_slot, tok_code)
+
     def _spatial(self, store, tmp: _Temporal, ijk, has, stream_ok, now, r):
         """Merge the evicted tokens into their voxels, then retrieve around the chunk's points (batched)."""
+        store = self._merge_evicted(store, tmp)
+        return self._retrieve(store, ijk, has, now, r)
+
+    def _merge_evicted(self, store, tmp: _Temporal):
+        """Algorithm 1 for the evicted tokens whose voxel is still the one they were assigned to."""
         o = self.o
         b = store.codes.shape[0]
         bi = jnp.arange(b)[:, None, None, None]
@@ -210,6 +226,11 @@ class StacPolicy:
         store = store._replace(dropped=store.dropped + lost // (ev_slot.shape[1] * ev_slot.shape[2]))
         store = voxel.merge_tokens(store, ev_slot, tmp.ev_k, tmp.ev_v, tmp.ev_score, lam=o.merge_threshold,
                                    weighting=o.weighting)
+        return store
+
+    def _retrieve(self, store, ijk, has, now, r):
+        """The neighbour voxels of the chunk's points give up to r tokens per (layer, head) for the next step."""
+        o = self.o
         n_query = ijk.shape[1] * len(retrieval.ball_offsets(o.retrieval_radius))
         s_max = min(o.retrieval_voxels, store.codes.shape[1], n_query)
         slots, slots_ok, overflow = retrieval.neighbor_slots(store, ijk, has, o.retrieval_radius, s_max)

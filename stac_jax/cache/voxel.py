@@ -507,30 +507,11 @@ def touch(store: VoxelStore, slot: jax.Array, ok: jax.Array, now: jax.Array) -> 
 # ----------------------------------------------------------------------------------------------
 
 
-def _cosine(a: jax.Array, b: jax.Array) -> jax.Array:
-    """Cosine similarity over the last axis, norms clamped to COS_EPS, clipped to [-1, 1]."""
-    na = jnp.maximum(jnp.sqrt(jnp.sum(a * a, axis=-1)), COS_EPS)
-    nb = jnp.maximum(jnp.sqrt(jnp.sum(b * b, axis=-1)), COS_EPS)
-    return jnp.clip(jnp.sum(a * b, axis=-1) / (na * nb), -1.0, 1.0)
-
-
-def _take(x: jax.Array, i: jax.Array) -> jax.Array:
-    """x [..., K, *rest], i [...] int -> x[..., i, *rest] (a gather along the K axis)."""
-    idx = i.astype(jnp.int32).reshape(i.shape + (1,) * (x.ndim - i.ndim))
-    return jnp.take_along_axis(x, idx, axis=i.ndim).squeeze(i.ndim)
-
-
 def _first_argmax(x: jax.Array) -> jax.Array:
     """[..., K] -> [...] int32 index of the first maximum (0 if all are -inf)."""
     iota = jax.lax.broadcasted_iota(jnp.int32, x.shape, x.ndim - 1)
     best = jnp.max(x, axis=-1, keepdims=True)
     return jnp.min(jnp.where(x == best, iota, x.shape[-1]), axis=-1) % x.shape[-1]
-
-
-def _at(i: jax.Array, K: int) -> jax.Array:
-    """i [...] int -> [..., K] bool one-hot mask of position i."""
-    iota = jax.lax.broadcasted_iota(jnp.int32, i.shape + (K,), i.ndim)
-    return iota == i[..., None].astype(jnp.int32)
 
 
 def _weight(cos: jax.Array, weighting: MergeWeighting) -> jax.Array:
@@ -539,87 +520,121 @@ def _weight(cos: jax.Array, weighting: MergeWeighting) -> jax.Array:
     return jnp.exp(cos)
 
 
-def _merge_step(state: dict, km, vm, sm, active, lam, weighting: MergeWeighting) -> dict:
-    """Algorithm 1 for ONE incoming token per voxel, vectorized over voxels.
+def _norm(x: jax.Array) -> jax.Array:
+    """[..., D] -> [...] L2 norm clamped to COS_EPS (the norms of `_cosine`)."""
+    return jnp.maximum(jnp.sqrt(jnp.sum(x * x, axis=-1)), COS_EPS)
 
-    state: gathered voxel state, every leaf [..., G|E, (D)] float32 / bool ("..." = voxels).
-    km, vm [..., D] f32 incoming token; sm [...] its score; active [...] bool (a token is there).
+
+def _cos(dot: jax.Array, na: jax.Array, nb: jax.Array) -> jax.Array:
+    """Cosine from a dot product and clamped norms, clipped to [-1, 1] (as `_cosine`)."""
+    return jnp.clip(dot / (na * nb), -1.0, 1.0)
+
+
+def _dots(x: jax.Array, y: jax.Array) -> jax.Array:
+    """x [..., K, D], y [..., D] -> [..., K] dot products."""
+    return jnp.sum(x * y[..., None, :], axis=-1)
+
+
+def _pick(x: jax.Array, onehot: jax.Array) -> jax.Array:
+    """x [..., K, *rest], onehot [..., K] bool (at most one True) -> x at the True position (0 if none).
+    Exact: the other K - 1 terms are exact zeros."""
+    mask = onehot.reshape(onehot.shape + (1,) * (x.ndim - onehot.ndim))
+    return jnp.sum(jnp.where(mask, x, jnp.zeros((), x.dtype)), axis=onehot.ndim - 1)
+
+
+def _mix(za: jax.Array, a: jax.Array, wb: jax.Array, b: jax.Array) -> jax.Array:
+    """(za a + wb b) / (za + wb) with za, wb [...] and a, b [..., D] (the merge of Algorithm 1)."""
+    return (za[..., None] * a + wb[..., None] * b) / (za + wb)[..., None]
+
+
+def _merge_step(st: dict, km, vm, kn, sm, active, lam, weighting: MergeWeighting) -> dict:
+    """Algorithm 1 for ONE incoming token per voxel group, vectorized over groups ("..." = [R, S]).
+
+    st: the gathered block state, float32 / bool / int32: g_k, g_v [..., G, D], g_z, g_n, g_score, g_nrm
+    (clamped key norms), g_valid [..., G]; e_k, e_v [..., E, D], e_score, e_nrm [..., E], e_len [...] (the
+    buffer is a prefix of that length). km, vm [..., D] the incoming token, kn [...] its clamped key norm,
+    sm [...] its score, active [...] bool (a token is there).
+
+    Written for few, large ops: every per-entry read is a one-hot select-and-sum (no gathers), the representative
+    table is rewritten once per step for the one-to-one merge and once more only when some group of the block
+    aggregates (`lax.cond`), and norms are carried instead of recomputed.
     """
-    Gk, Gv, Gz, Gn, Gs, Gval = (state[x] for x in ("g_k", "g_v", "g_z", "g_n", "g_score", "g_valid"))
-    Ek, Ev, Es, Eval = (state[x] for x in ("e_k", "e_v", "e_score", "e_valid"))
-    G = Gval.shape[-1]
-    E = Eval.shape[-1]
+    Gk, Gv, Gz, Gn, Gs, Gnrm, Gval = (st[x] for x in ("g_k", "g_v", "g_z", "g_n", "g_score", "g_nrm", "g_valid"))
+    Ek, Ev, Es, Enrm, e_len = (st[x] for x in ("e_k", "e_v", "e_score", "e_nrm", "e_len"))
+    G, E = Gval.shape[-1], Es.shape[-1]
     neg_inf = jnp.float32(-jnp.inf)
+    iota_g = jax.lax.broadcasted_iota(jnp.int32, Gval.shape, Gval.ndim - 1)
+    iota_e = jax.lax.broadcasted_iota(jnp.int32, Es.shape, Es.ndim - 1)
 
-    # 1) One-to-one merge into the most similar representative (cos >= lam).
-    cos_g = jnp.where(Gval, _cosine(km[..., None, :], Gk), neg_inf)  # [..., G]
-    p = _first_argmax(cos_g)  # first max -> lowest index on ties
+    # 1) One-to-one merge into the most similar representative (cos >= lam; first max on ties).
+    cos_g = jnp.where(Gval, _cos(_dots(Gk, km), Gnrm, kn[..., None]), neg_inf)  # [..., G]
     cos_p = jnp.max(cos_g, axis=-1)
-    do_merge = active & jnp.any(Gval, axis=-1) & (cos_p >= lam)
+    oh_p = iota_g == jnp.min(jnp.where(cos_g == cos_p[..., None], iota_g, G), axis=-1)[..., None]
+    do_merge = active & (cos_p >= lam)  # cos_p = -inf when G is empty
+    at_p = oh_p & do_merge[..., None]
     w = _weight(cos_p, weighting)
-    at_p = _at(p, G) & do_merge[..., None]  # [..., G]
-    zp = _take(Gz, p)
-    merged_k = (zp[..., None] * _take(Gk, p) + w[..., None] * km) / (zp + w)[..., None]
-    merged_v = (zp[..., None] * _take(Gv, p) + w[..., None] * vm) / (zp + w)[..., None]
-    Gk = jnp.where(at_p[..., None], merged_k[..., None, :], Gk)
-    Gv = jnp.where(at_p[..., None], merged_v[..., None, :], Gv)
+    zp = _pick(Gz, oh_p)
+    mk = _mix(zp, _pick(Gk, oh_p), w, km)
+    mv = _mix(zp, _pick(Gv, oh_p), w, vm)
+    Gk = jnp.where(at_p[..., None], mk[..., None, :], Gk)
+    Gv = jnp.where(at_p[..., None], mv[..., None, :], Gv)
     Gz = jnp.where(at_p, (zp + w)[..., None], Gz)
     Gn = jnp.where(at_p, Gn + 1.0, Gn)
     Gs = jnp.where(at_p, jnp.maximum(Gs, sm[..., None]), Gs)
+    Gnrm = jnp.where(at_p, _norm(mk)[..., None], Gnrm)
 
-    # 2) Otherwise append to the buffer (a prefix, so the next row is its length).
+    # 2) Otherwise append to the buffer at position e_len.
     append = active & ~do_merge
-    e_len = jnp.sum(Eval, axis=-1, dtype=jnp.int32)
-    at_e = _at(e_len, E) & append[..., None]  # [..., E]
+    at_e = (iota_e == e_len[..., None]) & append[..., None]  # [..., E]
     Ek = jnp.where(at_e[..., None], km[..., None, :], Ek)
     Ev = jnp.where(at_e[..., None], vm[..., None, :], Ev)
     Es = jnp.where(at_e, sm[..., None], Es)
-    Eval = Eval | at_e
-
-    # 3) Full buffer -> aggregate it around its highest-scored pivot (first on ties).
+    Enrm = jnp.where(at_e, kn[..., None], Enrm)
     do_agg = append & (e_len + 1 == E)
-    q = _first_argmax(jnp.where(Eval, Es, neg_inf))
-    om = jnp.where(Eval, _weight(_cosine(Ek, _take(Ek, q)[..., None, :]), weighting), 0.0)  # [..., E]
-    z_new = jnp.sum(om, axis=-1)
-    k_new = jnp.sum(om[..., None] * Ek, axis=-2) / z_new[..., None]
-    v_new = jnp.sum(om[..., None] * Ev, axis=-2) / z_new[..., None]
-    s_new = _take(Es, q)
+    e_len = jnp.where(do_agg, 0, e_len + append.astype(jnp.int32))
+    g_state = (Gk, Gv, Gz, Gn, Gs, Gnrm, Gval)
 
-    # 4) Full G -> re-merge: fold the lowest-Z representative l into its most similar other one.
-    remerge = do_agg & (jnp.sum(Gval, axis=-1) == G)
-    l = _first_argmax(jnp.where(Gval, -Gz, neg_inf))
-    kl = _take(Gk, l)
-    cos_l = jnp.where(Gval & ~_at(l, G), _cosine(kl[..., None, :], Gk), neg_inf)
-    p2 = _first_argmax(cos_l)
-    cos_2 = jnp.max(cos_l, axis=-1)
-    zl = _take(Gz, l)
-    if weighting is MergeWeighting.UNIFORM:
-        w_hat = zl  # a representative of Z_l tokens counts Z_l times: a plain average over all its tokens
-    else:
-        w_hat = zl * jnp.exp(cos_2 - 1.0)  # e^-1 * Z_l * exp(cos)
-    at_p2 = _at(p2, G) & remerge[..., None]
-    z2 = _take(Gz, p2)
-    rem_k = (z2[..., None] * _take(Gk, p2) + w_hat[..., None] * kl) / (z2 + w_hat)[..., None]
-    rem_v = (z2[..., None] * _take(Gv, p2) + w_hat[..., None] * _take(Gv, l)) / (z2 + w_hat)[..., None]
-    Gk = jnp.where(at_p2[..., None], rem_k[..., None, :], Gk)
-    Gv = jnp.where(at_p2[..., None], rem_v[..., None, :], Gv)
-    Gz = jnp.where(at_p2, (z2 + w_hat)[..., None], Gz)
-    Gn = jnp.where(at_p2, Gn + _take(Gn, l)[..., None], Gn)
-    Gs = jnp.where(at_p2, jnp.maximum(Gs, _take(Gs, l)[..., None]), Gs)
-    Gval = Gval & ~(_at(l, G) & remerge[..., None])  # pop l
+    def aggregate(g_state):
+        """3)-5) for the groups whose buffer is full: aggregate, re-merge if G is full, insert."""
+        Gk, Gv, Gz, Gn, Gs, Gnrm, Gval = g_state
+        # 3) the buffer (all E entries valid here) around its highest-scored pivot (first on ties)
+        oh_q = iota_e == _first_argmax(Es)[..., None]
+        kq = _pick(Ek, oh_q)
+        om = _weight(_cos(_dots(Ek, kq), Enrm, _pick(Enrm, oh_q)[..., None]), weighting)  # [..., E]
+        z_new = jnp.sum(om, axis=-1)
+        k_new = jnp.sum(om[..., None] * Ek, axis=-2) / z_new[..., None]
+        v_new = jnp.sum(om[..., None] * Ev, axis=-2) / z_new[..., None]
+        s_new = _pick(Es, oh_q)
+        # 4) full G: fold the lowest-Z representative l into its most similar other one p2
+        remerge = do_agg & jnp.all(Gval, axis=-1)
+        oh_l = iota_g == _first_argmax(jnp.where(Gval, -Gz, neg_inf))[..., None]
+        kl, zl = _pick(Gk, oh_l), _pick(Gz, oh_l)
+        cos_l = jnp.where(Gval & ~oh_l, _cos(_dots(Gk, kl), Gnrm, _pick(Gnrm, oh_l)[..., None]), neg_inf)
+        cos_2 = jnp.max(cos_l, axis=-1)
+        oh_2 = iota_g == jnp.min(jnp.where(cos_l == cos_2[..., None], iota_g, G), axis=-1)[..., None]
+        w_hat = zl if weighting is MergeWeighting.UNIFORM else zl * jnp.exp(cos_2 - 1.0)
+        z2 = _pick(Gz, oh_2)
+        rk = _mix(z2, _pick(Gk, oh_2), w_hat, kl)
+        rv = _mix(z2, _pick(Gv, oh_2), w_hat, _pick(Gv, oh_l))
+        at_2 = oh_2 & remerge[..., None]
+        Gval = Gval & ~(oh_l & remerge[..., None])  # pop l
+        # 5) the aggregate goes into the lowest free slot
+        at_new = (iota_g == _first_argmax((~Gval).astype(jnp.int32))[..., None]) & do_agg[..., None]
+        up_k = jnp.where(at_2[..., None], rk[..., None, :], k_new[..., None, :])
+        up_v = jnp.where(at_2[..., None], rv[..., None, :], v_new[..., None, :])
+        at_up = at_2 | at_new
+        Gk = jnp.where(at_up[..., None], up_k, Gk)
+        Gv = jnp.where(at_up[..., None], up_v, Gv)
+        Gz = jnp.where(at_2, (z2 + w_hat)[..., None], jnp.where(at_new, z_new[..., None], Gz))
+        Gn = jnp.where(at_2, Gn + _pick(Gn, oh_l)[..., None], jnp.where(at_new, jnp.float32(E), Gn))
+        Gs = jnp.where(at_2, jnp.maximum(Gs, _pick(Gs, oh_l)[..., None]), jnp.where(at_new, s_new[..., None], Gs))
+        Gnrm = jnp.where(at_2, _norm(rk)[..., None], jnp.where(at_new, _norm(k_new)[..., None], Gnrm))
+        return Gk, Gv, Gz, Gn, Gs, Gnrm, Gval | at_new
 
-    # 5) Insert the aggregate into the lowest free slot and clear the buffer.
-    slot_new = _first_argmax((~Gval).astype(jnp.int32))
-    at_new = _at(slot_new, G) & do_agg[..., None]
-    Gk = jnp.where(at_new[..., None], k_new[..., None, :], Gk)
-    Gv = jnp.where(at_new[..., None], v_new[..., None, :], Gv)
-    Gz = jnp.where(at_new, z_new[..., None], Gz)
-    Gn = jnp.where(at_new, jnp.float32(E), Gn)
-    Gs = jnp.where(at_new, s_new[..., None], Gs)
-    Gval = Gval | at_new
-    Eval = Eval & ~do_agg[..., None]
-    return dict(g_k=Gk, g_v=Gv, g_z=Gz, g_n=Gn, g_score=Gs, g_valid=Gval,
-                e_k=Ek, e_v=Ev, e_score=Es, e_valid=Eval)
+    g_state = jax.lax.cond(jnp.any(do_agg), aggregate, lambda g: g, g_state)
+    Gk, Gv, Gz, Gn, Gs, Gnrm, Gval = g_state
+    return dict(g_k=Gk, g_v=Gv, g_z=Gz, g_n=Gn, g_score=Gs, g_nrm=Gnrm, g_valid=Gval,
+                e_k=Ek, e_v=Ev, e_score=Es, e_nrm=Enrm, e_len=e_len)
 
 
 _MERGE_FIELDS = _ENTRY_FIELDS
@@ -669,10 +684,13 @@ def _merge_tokens_impl(store: VoxelStore, slot, k, v, score, lam, weighting: Mer
     Ng = min(N, V)  # distinct voxels per row in one call
     s_idx, g_start, g_count, g_slot = _group_tokens(slot.reshape(R, N), V, Ng)
     row_base = jnp.arange(R, dtype=jnp.int32)[:, None] * V  # flat store rows: r*V + slot
-    tok_base = jnp.arange(R, dtype=jnp.int32)[:, None] * N  # flat token rows: r*N + n
-    k32 = k.astype(jnp.float32).reshape(R * N, D)
-    v32 = v.astype(jnp.float32).reshape(R * N, D)
-    s32 = score.astype(jnp.float32).reshape(R * N)
+    tok_base = jnp.arange(R, dtype=jnp.int32)[:, None] * N  # flat token rows: r*N + position
+    # The tokens in (slot, index) order, once: rank r of the group starting at `start` is position start + r.
+    order = (tok_base + s_idx).reshape(R * N)
+    k32 = k.astype(jnp.float32).reshape(R * N, D)[order]
+    v32 = v.astype(jnp.float32).reshape(R * N, D)[order]
+    s32 = score.astype(jnp.float32).reshape(R * N)[order]
+    kn32 = _norm(k32)  # [R*N] clamped key norms
     lam = jnp.asarray(lam, jnp.float32)
     fields = {name: getattr(store, name).reshape((R * V,) + getattr(store, name).shape[4:])
               for name in _MERGE_FIELDS}  # [R*V, G|E, (D)]
@@ -687,16 +705,20 @@ def _merge_tokens_impl(store: VoxelStore, slot, k, v, score, lam, weighting: Mer
                  for name, x in fields.items()}  # each [R, S, G|E, (D)]
         n_g = n_g - per_stream(state["g_valid"])
         n_e = n_e - per_stream(state["e_valid"])
+        e_valid = state.pop("e_valid")
+        state.update(g_nrm=_norm(state["g_k"]), e_nrm=_norm(state["e_k"]),
+                     e_len=jnp.sum(e_valid, axis=-1, dtype=jnp.int32))  # the buffer is a prefix
 
         def body(carry):
             r, st = carry
             active = r < count  # [R, S]
-            pos = jnp.minimum(start + r, N - 1)
-            tok = tok_base + jnp.take_along_axis(s_idx, pos, axis=1)  # [R, S] flat token rows
-            return r + 1, _merge_step(st, k32[tok], v32[tok], s32[tok], active, lam, weighting)
+            tok = tok_base + jnp.minimum(start + r, N - 1)  # [R, S] flat token rows
+            return r + 1, _merge_step(st, k32[tok], v32[tok], kn32[tok], s32[tok], active, lam, weighting)
 
         max_count = jnp.max(count)
         _, state = jax.lax.while_loop(lambda c: c[0] < max_count, body, (jnp.zeros((), jnp.int32), state))
+        state["e_valid"] = jax.lax.broadcasted_iota(jnp.int32, e_valid.shape, 2) < state["e_len"][..., None]
+        state = {name: state[name] for name in _MERGE_FIELDS}
         dst = jnp.where(count > 0, row, R * V)  # unused groups are dropped
         fields = {name: x.at[dst].set(state[name].astype(x.dtype), mode="drop") for name, x in fields.items()}
         return fields, n_g + per_stream(state["g_valid"]), n_e + per_stream(state["e_valid"])
