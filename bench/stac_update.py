@@ -9,7 +9,8 @@ Synthetic outputs (no model): random keys/values, uniform column sums, and world
 at one place: every evicted token of a chunk shares ONE voxel, issue 11's worst case) and `spread` (patch i of frame
 f in grid voxel (f·patches + i) mod min(V, 4·chunk·patches): every token of a chunk in its own voxel when the store
 holds that many, cycling over a fixed set so nothing is evicted once warm).
-`--collapse` runs the room, collapse and spread scenes side by side in this one process.
+`--collapse` runs the room, collapse and spread scenes side by side in this one process (`--scenes` picks a subset;
+`--interleave` runs step i of every scene before step i+1, so a shared machine's load hits every scene alike).
 `--capacity-x K` also runs the room scene with K× the budget (capacity independence).
 `--forward` also times one forward pass of a chunk of a random model of the same size (`--layers` aggregator
 layers; random parameters from `jax.eval_shape` + a fast random init), after the update runs.
@@ -109,7 +110,8 @@ def peak_rss_gb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
 
 
-def run_scene(cfg, args, scene: str, budget_bytes: int) -> dict:
+def scene_steps(cfg, args, scene: str, budget_bytes: int):
+    """Generator: yields after each timed update step of `scene`; its last value is the scene's result dict."""
     dtype = jnp.dtype(args.dtype)
     opts = stac_jax.CacheConfig.stac(store_budget_bytes=int(budget_bytes), max_voxels=args.max_voxels or 1 << 20)
     policy = StacPolicy(cfg, opts, CameraCacheMode.PER_ITERATION, dtype)
@@ -146,12 +148,27 @@ def run_scene(cfg, args, scene: str, budget_bytes: int) -> dict:
         print(f"  {scene:8s} step {i:3d} update {dt:8.3f} s  voxels {stats['active_voxels']:6d}  evicted "
               f"{stats['evicted_voxels']:7d}  dropped {stats['dropped_tokens']:7d}  rss {peak_rss_gb():5.2f} GB",
               flush=True)
+        if i < args.steps - 1:
+            yield None
     times = [r["update_s"] for r in rows[2:]] or [r["update_s"] for r in rows]
     res = dict(scene=scene, budget_bytes=int(budget_bytes), voxel_slots=V, compile_s=compile_s,
                median_update_s=float(np.median(times)), steps=rows, device_bytes=stac_mod.cache_device_bytes(cache),
                store_bytes=int(sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(cache.extra.store))))
     del cache
-    return res
+    yield res
+
+
+def run_scenes(cfg, args, jobs: list[tuple[str, float]]) -> list[dict]:
+    """Runs (scene, budget) jobs one after the other, or, with --interleave, step i of every job before step i+1
+    (every scene's cache held at once; a shared machine's load then hits all scenes alike)."""
+    if not args.interleave:
+        return [list(scene_steps(cfg, args, scene, budget))[-1] for scene, budget in jobs]
+    gens = [scene_steps(cfg, args, scene, budget) for scene, budget in jobs]
+    last = [None] * len(gens)
+    for _ in range(args.steps):
+        for j, g in enumerate(gens):
+            last[j] = next(g)
+    return last
 
 
 def time_forward(cfg: ModelConfig, args) -> dict:
@@ -190,6 +207,10 @@ def main():
     ap.add_argument("--budget-gb", type=float, default=0.5, help="voxel store budget (StacOptions.store_budget_bytes)")
     ap.add_argument("--scene", choices=["room", "collapse", "spread"], default="room")
     ap.add_argument("--collapse", action="store_true", help="run room, collapse and spread side by side")
+    ap.add_argument("--interleave", action="store_true", help="run step i of every scene before step i+1 "
+                    "(all caches held at once: for ratios on a shared machine at small sizes)")
+    ap.add_argument("--scenes", default="", help="with --collapse: the scenes to run, comma-separated "
+                    "(default room,collapse,spread; collapse and spread are needed for the ratio)")
     ap.add_argument("--capacity-x", type=float, default=0.0, help="also run the room with this many times the budget")
     ap.add_argument("--forward", action="store_true", help="also time one forward pass of a random model")
     ap.add_argument("--layers", type=int, default=24, help="aggregator depth L (released: 24)")
@@ -207,12 +228,14 @@ def main():
           f"P={cfg.tokens_per_frame(args.height, args.width)} chunk {args.chunk} {args.dtype}, "
           f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, jax {jax.__version__}")
     budget = args.budget_gb * 1e9
-    runs = []
-    scenes = ["room", "collapse", "spread"] if args.collapse else [args.scene]
-    for scene in scenes:
-        runs.append(run_scene(cfg, args, scene, budget))
-    if args.capacity_x:
-        runs.append(run_scene(cfg, args, "room", budget * args.capacity_x))
+    scenes = (args.scenes.split(",") if args.scenes else ["room", "collapse", "spread"]) if args.collapse \
+        else [args.scene]
+    if args.collapse and not {"collapse", "spread"} <= set(scenes):
+        ap.error("--scenes must include collapse and spread")
+    if args.capacity_x and "room" not in scenes:
+        scenes.append("room")  # the 1x budget baseline of the capacity ratio
+    jobs = [(scene, budget) for scene in scenes] + ([("room", budget * args.capacity_x)] if args.capacity_x else [])
+    runs = run_scenes(cfg, args, jobs)
     result = dict(config=dict(L=cfg.depth, H=cfg.num_heads, D=cfg.head_dim, height=args.height, width=args.width,
                               chunk=args.chunk, dtype=args.dtype, steps=args.steps),
                   runs=runs, machine=dict(cpus=os.cpu_count(), platform=platform.platform(), jax=jax.__version__,
@@ -226,9 +249,10 @@ def main():
     by = {(r["scene"], r["budget_bytes"]): r["median_update_s"] for r in runs}
     if args.collapse:
         result["collapse_over_spread"] = by[("collapse", budget)] / by[("spread", budget)]
-        result["collapse_over_room"] = by[("collapse", budget)] / by[("room", budget)]
-        print(f"collapse / spread = {result['collapse_over_spread']:.2f}, collapse / room = "
-              f"{result['collapse_over_room']:.2f}")
+        print(f"collapse / spread = {result['collapse_over_spread']:.2f}")
+        if ("room", budget) in by:
+            result["collapse_over_room"] = by[("collapse", budget)] / by[("room", budget)]
+            print(f"collapse / room = {result['collapse_over_room']:.2f}")
     if args.capacity_x:
         result["capacity_ratio"] = by[("room", budget * args.capacity_x)] / by[("room", budget)]
         print(f"{args.capacity_x:g}x budget / 1x budget median update = {result['capacity_ratio']:.2f}")

@@ -521,12 +521,12 @@ def _weight(cos: jax.Array, weighting: MergeWeighting) -> jax.Array:
 
 
 def _norm(x: jax.Array) -> jax.Array:
-    """[..., D] -> [...] L2 norm clamped to COS_EPS (the norms of `_cosine`)."""
+    """[..., D] -> [...] L2 norm clamped to COS_EPS (the norms of every cosine of Algorithm 1)."""
     return jnp.maximum(jnp.sqrt(jnp.sum(x * x, axis=-1)), COS_EPS)
 
 
 def _cos(dot: jax.Array, na: jax.Array, nb: jax.Array) -> jax.Array:
-    """Cosine from a dot product and clamped norms, clipped to [-1, 1] (as `_cosine`)."""
+    """Cosine from a dot product and clamped norms (`_norm`), clipped to [-1, 1]."""
     return jnp.clip(dot / (na * nb), -1.0, 1.0)
 
 
@@ -802,6 +802,12 @@ def merge_tokens(
     that small gathered block, and the state is scattered back ONCE (distinct voxels, so no
     write conflicts). The sum over blocks of size x trip count is at most about 5x the number of
     tokens merged, so one voxel receiving every token costs about what spreading them does.
+    The loop body (`_merge_step`) is written for few, large ops: the tokens are put in (slot,
+    index) order once per call, key norms are computed once (tokens) or carried (entries), every
+    per-entry read is an exact one-hot select-and-sum, G is rewritten once per step for the
+    one-to-one merge, and the aggregation / re-merge / insertion runs (under `lax.cond`) only on
+    the steps where some group of the block fills its buffer. The processing order is the one above
+    (unchanged), so the result is Algorithm 1's, equal to the sequential reference.
     Not donated: jit the caller with the store donated.
     """
     check_store(store)
