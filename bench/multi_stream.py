@@ -33,7 +33,7 @@ import jax  # noqa: E402
 import stac_jax  # noqa: E402
 from stac_jax.checkpoint import Model, param_shapes  # noqa: E402
 from bench.stream_latency import make_frames  # noqa: E402
-from stac_jax.cli import DEMO_CHECKPOINT  # noqa: E402
+from stac_jax.cli import TINY_CHECKPOINT  # noqa: E402
 
 OUT = ROOT / "bench" / "out"
 MID = stac_jax.ModelConfig(embed_dim=256, depth=8, num_heads=4, enc_depth=4, enc_heads=4, dpt_features=64,
@@ -105,7 +105,7 @@ def main(argv=None):
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--out", default=str(OUT / "multi_stream.json"))
     args = p.parse_args(argv)
-    models = {"tiny": lambda: stac_jax.load(DEMO_CHECKPOINT), "mid": lambda: random_model(MID)}
+    models = {"tiny": lambda: stac_jax.load(TINY_CHECKPOINT), "mid": lambda: random_model(MID)}
     rows = []
     for name in args.models:
         rows += bench_model(name, models[name](), args)

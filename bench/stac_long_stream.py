@@ -51,10 +51,10 @@ def write_json(path, obj):
 def run_tiny(args):
     from stac_memory import frames_for  # the bundled frames with a drift
 
-    from stac_jax.cli import DEMO_CHECKPOINT
+    from stac_jax.cli import TINY_CHECKPOINT
     from stac_jax.session import clear_step_cache
 
-    model = stac_jax.load(DEMO_CHECKPOINT)
+    model = stac_jax.load(TINY_CHECKPOINT)
     base = frames_for(64, (56, 70))
     clear_step_cache()
     cache = stac_jax.CacheConfig.stac(max_voxels=args.max_voxels, conf_threshold=1.0)

@@ -24,13 +24,13 @@ sys.path.insert(0, ROOT)
 import jax  # noqa: E402
 
 import stac_jax  # noqa: E402
-from stac_jax.cli import DEMO_CHECKPOINT, DEMO_FRAMES  # noqa: E402
+from stac_jax.cli import TINY_CHECKPOINT, TINY_FRAMES  # noqa: E402
 from stac_jax.io import list_images, read_rgb  # noqa: E402
 
 
 def frames_for(n, size):
     """n frames cycling through the bundled sample frames with a drift (a camera that revisits places)."""
-    base = [read_rgb(p).astype(np.float32) / 255.0 for p in list_images(DEMO_FRAMES)]
+    base = [read_rgb(p).astype(np.float32) / 255.0 for p in list_images(TINY_FRAMES)]
     h, w = size
     out = []
     for i in range(n):
@@ -67,7 +67,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--frames", type=int, default=200)
     ap.add_argument("--chunk", type=int, default=4)
-    ap.add_argument("--checkpoint", default=DEMO_CHECKPOINT)
+    ap.add_argument("--checkpoint", default=TINY_CHECKPOINT)
     ap.add_argument("--size", default="56x70", help="HxW, multiples of 14")
     ap.add_argument("--max-voxels", type=int, default=2048)
     ap.add_argument("--out", default=os.path.join(ROOT, "bench", "out"))

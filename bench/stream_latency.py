@@ -31,7 +31,7 @@ sys.path.insert(0, str(ROOT))
 import jax  # noqa: E402
 
 import stac_jax  # noqa: E402
-from stac_jax.cli import DEMO_CHECKPOINT, DEMO_FRAMES  # noqa: E402
+from stac_jax.cli import TINY_CHECKPOINT, TINY_FRAMES  # noqa: E402
 from stac_jax.io import list_images, read_rgb  # noqa: E402
 
 OUT = ROOT / "bench" / "out"
@@ -44,7 +44,7 @@ def make_frames(n: int, height: int, width: int) -> list[np.ndarray]:
     if height % 14 or width % 14:
         raise ValueError(f"--height and --width must be multiples of 14, got {height}x{width}")
     base = []
-    for path in list_images(DEMO_FRAMES):
+    for path in list_images(TINY_FRAMES):
         img = read_rgb(path)
         if img.shape[:2] != (height, width):
             img = np.asarray(Image.fromarray(img).resize((width, height), Image.Resampling.BICUBIC))
@@ -129,7 +129,7 @@ def main(argv=None) -> int:
     ap.add_argument("--width", type=int, default=70)
     ap.add_argument("--chunk-size", type=int, default=1)
     ap.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
-    ap.add_argument("--checkpoint", default=DEMO_CHECKPOINT, help="converted checkpoint (default: bundled tiny)")
+    ap.add_argument("--checkpoint", default=TINY_CHECKPOINT, help="converted checkpoint (default: bundled tiny)")
     ap.add_argument("--out", default=str(OUT), help="output folder (default bench/out)")
     args = ap.parse_args(argv)
     if args.frames < 2 * args.chunk_size:

@@ -6,8 +6,10 @@ import os
 import sys
 
 ASSETS = os.path.join(os.path.dirname(__file__), "assets")
-DEMO_FRAMES = os.path.join(ASSETS, "sample_frames")
-DEMO_CHECKPOINT = os.path.join(ASSETS, "tiny_stream3r")
+DEMO_FRAMES = os.path.join(ASSETS, "sample_frames")  # 16 frames of a held-out synthetic room + ground_truth.npz
+DEMO_CHECKPOINT = os.path.join(ASSETS, "small_synthetic")  # the trained small Causal-VGGT (docs/TRAINING.md)
+TINY_CHECKPOINT = os.path.join(ASSETS, "tiny_stream3r")  # the random upstream tiny model (parity fixture)
+TINY_FRAMES = os.path.join(ASSETS, "tiny_frames")  # 8 frames of 56x70: quick runs of the tiny model
 
 
 def _version() -> str:
@@ -27,7 +29,8 @@ def _add_reconstruct(sub):
                    help="a folder of images, a glob ('frames/*.jpg'), image files, or one video file "
                         "(default: the bundled sample frames)")
     p.add_argument("--checkpoint", default=DEMO_CHECKPOINT,
-                   help="converted checkpoint directory (default: the bundled tiny random model)")
+                   help="converted checkpoint directory (default: the bundled small model trained on synthetic "
+                        "rooms)")
     p.add_argument("--out", required=True, help="output folder (written atomically)")
     p.add_argument("--cache", default="stac", help="stac | window:N | full (default stac: bounded memory)")
     p.add_argument("--start", type=int, default=0, help="first frame (index into the sorted images / the video)")
@@ -44,6 +47,11 @@ def _add_reconstruct(sub):
                    help="frames between resume checkpoints (at chunk boundaries)")
     p.add_argument("--force", action="store_true", help="replace existing results (or an interrupted run) whole")
     p.add_argument("--resume", action="store_true", help="continue an interrupted run of the same --out")
+    p.add_argument("--ground-truth", default=None, metavar="FILE",
+                   help="ground_truth.npz of the input frames (format: stac_jax/ground_truth.py): print the error "
+                        "against it and add it to stats.json (default: the input folder's ground_truth.npz, if "
+                        "any, as the bundled sample has)")
+    p.add_argument("--no-ground-truth", action="store_true", help="do not score against a ground truth")
     p.add_argument("--no-progress", action="store_true")
 
 
@@ -55,8 +63,12 @@ def _add_view(sub):
 
 
 def _run_reconstruct(args) -> int:
-    from stac_jax.reconstruct import JobOptions, reconstruct
+    from stac_jax.ground_truth import report_lines
+    from stac_jax.reconstruct import AUTO, JobOptions, reconstruct
 
+    if args.no_ground_truth and args.ground_truth is not None:
+        raise ValueError("--ground-truth and --no-ground-truth exclude each other")
+    truth = None if args.no_ground_truth else (args.ground_truth or AUTO)
     inputs = args.inputs[0] if len(args.inputs) == 1 else args.inputs
     options = JobOptions(cache=args.cache, chunk_size=args.chunk_size, dtype=args.dtype,
                          conf_percentile=args.conf_percentile, mode=args.mode, max_voxels=args.max_points,
@@ -64,7 +76,7 @@ def _run_reconstruct(args) -> int:
     try:
         stats = reconstruct(inputs, args.checkpoint, args.out, options, start=args.start, stride=args.stride,
                             max_frames=args.max_frames, force=args.force, resume=args.resume,
-                            progress=not args.no_progress)
+                            progress=not args.no_progress, ground_truth=truth)
     except KeyboardInterrupt:
         print(f"interrupted: continue with the same command and --resume (or start again with --force)",
               file=sys.stderr)
@@ -72,9 +84,14 @@ def _run_reconstruct(args) -> int:
     print(f"wrote {args.out}: {stats['frames']} frames, {stats['points_written']} points, "
           f"{stats['fps']:.2f} frames/s (points.ply, trajectory.txt, sparse/0/, scene.glb, preview.png, "
           "frames/, stats.json)")
-    if os.path.abspath(args.checkpoint) == os.path.abspath(DEMO_CHECKPOINT):
-        print("note: the bundled model is a tiny RANDOM model, so the geometry is meaningless; convert the released "
+    if "ground_truth" in stats:
+        print("\n".join(report_lines(stats["ground_truth"])))
+    if os.path.abspath(args.checkpoint) == os.path.abspath(TINY_CHECKPOINT):
+        print("note: the tiny model has RANDOM weights, so the geometry is meaningless; convert the released "
               "checkpoint (see README) for real reconstructions")
+    elif os.path.abspath(args.checkpoint) == os.path.abspath(DEMO_CHECKPOINT):
+        print("note: the bundled model is small and was trained only on synthetic rooms (docs/TRAINING.md); for "
+              "real photos and videos convert a released checkpoint (see README)")
     return 0
 
 

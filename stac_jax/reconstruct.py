@@ -4,7 +4,9 @@ Everything is checked before the first step (options, every input, the output pa
 memory); results go into a temporary folder renamed on success (`export/outdir.py`). Per frame the job writes
 `frames/NNNNNN.npz` and adds the confident points to a bounded voxel accumulator; at the end it writes
 `points.ply`, `trajectory.txt` (TUM, camera-to-world), `sparse/0/*.txt` (COLMAP), `scene.glb`, `preview.png` and
-`stats.json`. Every `checkpoint_every` frames (at a chunk boundary) the session, the accumulator and the
+`stats.json`. With a ground truth (`--ground-truth FILE`, or the input folder's `ground_truth.npz`, which the
+bundled sample has; checked against the frames up front) `stats.json` also holds the error against it
+(`stac_jax.ground_truth`; this reads every frame's depth and points back, 16 bytes a pixel). Every `checkpoint_every` frames (at a chunk boundary) the session, the accumulator and the
 progress are checkpointed into the temporary folder, so `resume=True` continues a killed run bit for bit.
 """
 from __future__ import annotations
@@ -24,6 +26,7 @@ from stac_jax.export.colmap import finite_intrinsics, write_colmap
 from stac_jax.export.frames import read_cameras, read_frame, write_frame
 from stac_jax.export.outdir import OutputDir
 from stac_jax.export.points import PointAccumulator
+from stac_jax.ground_truth import find_ground_truth, load_ground_truth, match_frames, score
 from stac_jax.export.preview import write_preview
 from stac_jax.export.scene import write_glb
 from stac_jax.inputs import open_source
@@ -36,6 +39,7 @@ from stac_jax.step import StreamShape
 
 RESUME_DIR = "_resume"  # inside the partial folder: session/, points.npz, job.json
 PREVIEW_FRAMES = 4
+AUTO = "auto"  # ground_truth=AUTO: the input folder's ground_truth.npz, if it has one
 
 
 @dataclasses.dataclass(frozen=True)
@@ -75,14 +79,20 @@ def _progress(iterable, total, desc, initial=0):
 
 def reconstruct(inputs, checkpoint, out_dir, options: JobOptions = JobOptions(), *, start: int = 0,
                 stride: int = 1, max_frames: int | None = None, force: bool = False, resume: bool = False,
-                progress: bool = True) -> dict:
+                progress: bool = True, ground_truth=AUTO) -> dict:
     """Run the job; returns the stats dict also written to `stats.json`. `inputs`: a folder, a glob, an image or
-    video file, or a list of image files."""
+    video file, or a list of image files. `ground_truth`: a ground-truth file of the input frames, None, or AUTO
+    (the input folder's `ground_truth.npz` if any); with one, `stats["ground_truth"]` is the error against it."""
     options.check()
     out = OutputDir(out_dir, force=force, resume=resume)
     out.check()
     source = open_source(inputs, start=start, stride=stride, max_frames=max_frames, mode=options.mode)
-    out.protect(list(source.files) + [os.fspath(checkpoint), os.getcwd(), os.path.expanduser("~")])
+    truth_path = find_ground_truth(inputs) if ground_truth == AUTO else ground_truth
+    truth = None
+    if truth_path is not None:  # every frame of the input, before --start/--stride/--max-frames
+        truth = match_frames(load_ground_truth(truth_path), source, len(open_source(inputs, mode=options.mode)))
+    out.protect(list(source.files) + [os.fspath(checkpoint), os.getcwd(), os.path.expanduser("~")]
+                + ([os.fspath(truth_path)] if truth_path is not None else []))
     cache = CacheConfig.parse(options.cache, max_frames=len(source))
     model = load(checkpoint)
     session = Session(model, cache, options.chunk_size, dtype=options.dtype, preprocess_mode=options.mode)
@@ -94,6 +104,8 @@ def reconstruct(inputs, checkpoint, out_dir, options: JobOptions = JobOptions(),
     try:
         stats = _run(root, source, session, job, options, resume, progress)
         stats["checkpoint"], stats["inputs"] = os.fspath(checkpoint), _describe(inputs)
+        if truth is not None:
+            stats["ground_truth"] = _score(os.path.join(root, "frames"), stats["frames"], truth)
         with open(os.path.join(root, "stats.json"), "w") as f:
             json.dump(stats, f, indent=1)
         shutil.rmtree(os.path.join(root, RESUME_DIR), ignore_errors=True)
@@ -103,6 +115,17 @@ def reconstruct(inputs, checkpoint, out_dir, options: JobOptions = JobOptions(),
             out.abort()  # a failed run leaves nothing (a failed resume keeps what it resumed from)
         raise
     return stats
+
+
+def _score(frames_dir, n: int, truth) -> dict:
+    """The error of the written frames 0..n-1 against their ground truth."""
+    depth, points, ext = [], [], []
+    for i in range(n):
+        f = read_frame(frames_dir, i)
+        depth.append(f["depth"])
+        points.append(f["world_points"])
+        ext.append(f["extrinsic"])
+    return score(truth.select(range(n)), np.stack(depth), np.stack(points), np.stack(ext))
 
 
 def _describe(inputs) -> str | list[str]:

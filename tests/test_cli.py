@@ -1,5 +1,6 @@
-"""`stac-jax reconstruct` end to end on the bundled sample frames and tiny model: every output read back by an
-independent reader, inputs, refusals that leave nothing behind, --force, and --resume after an interruption.
+"""`stac-jax reconstruct` end to end with the tiny random model and its 56x70 frames (quick to compile): every
+output read back by an independent reader, inputs, refusals that leave nothing behind, --force, and --resume
+after an interruption. The shipped defaults (trained model, sample with ground truth) are in test_demo.py.
 
 Every model run uses the default STAC cache with 4-frame chunks at 56x70, so they share one compiled step.
 """
@@ -14,7 +15,7 @@ import pytest
 
 import stac_jax.reconstruct as job
 from media import write_mp4
-from stac_jax.cli import DEMO_FRAMES, main
+from stac_jax.cli import TINY_CHECKPOINT, TINY_FRAMES, main
 from stac_jax.export.frames import FIELDS
 from stac_jax.io import list_images, read_ply, read_rgb
 from stac_jax.model.geometry import camera_to_world
@@ -25,7 +26,10 @@ OUTPUTS = ["frames", "points.ply", "preview.png", "scene.glb", "sparse", "stats.
 
 
 def _reconstruct(*args) -> int:
-    return main(["reconstruct", *map(str, args), "--no-progress"])
+    """The job with the tiny model (an own --checkpoint wins) on the tiny frames unless an input is given."""
+    args = [str(a) for a in args]
+    inputs = [] if args and not args[0].startswith("--") else [TINY_FRAMES]
+    return main(["reconstruct", *inputs, "--checkpoint", TINY_CHECKPOINT, *args, "--no-progress"])
 
 
 def _read_tum(path) -> np.ndarray:
@@ -57,7 +61,7 @@ def test_default_run_writes_every_output_readable_elsewhere(full_run):
     assert sorted(os.listdir(out / "frames")) == [f"{i:06d}.npz" for i in range(FRAMES)]
     assert set(frames[0].files) == set(FIELDS)
     assert frames[0]["world_points"].shape == (H, W, 3) and frames[0]["depth"].shape == (H, W)
-    np.testing.assert_array_equal(frames[3]["image"], read_rgb(list_images(DEMO_FRAMES)[3]))
+    np.testing.assert_array_equal(frames[3]["image"], read_rgb(list_images(TINY_FRAMES)[3]))
     ext = np.stack([f["extrinsic"] for f in frames])
     intr = np.stack([f["intrinsic"] for f in frames])
     # points.ply: trimesh's PLY reader agrees with ours
@@ -89,7 +93,7 @@ def test_default_run_writes_every_output_readable_elsewhere(full_run):
 
 def test_video_input_with_stride(tmp_path):
     video = tmp_path / "clip.mp4"
-    write_mp4(video, np.stack([read_rgb(p) for p in list_images(DEMO_FRAMES)]))
+    write_mp4(video, np.stack([read_rgb(p) for p in list_images(TINY_FRAMES)]))
     out = tmp_path / "out"
     assert _reconstruct(video, "--stride", "2", "--out", out) == 0
     assert len(_read_tum(out / "trajectory.txt")) == 4
@@ -99,7 +103,7 @@ def test_video_input_with_stride(tmp_path):
 def _corrupt_folder(tmp_path):
     d = tmp_path / "frames"
     d.mkdir()
-    for i, p in enumerate(list_images(DEMO_FRAMES)[:3]):
+    for i, p in enumerate(list_images(TINY_FRAMES)[:3]):
         data = open(p, "rb").read()
         (d / f"{i}.png").write_bytes(data if i != 2 else data[:100])
     return d
@@ -224,7 +228,7 @@ def test_train_subcommand_reaches_the_training_cli(capsys):
 
 def test_force_never_replaces_a_folder_that_holds_the_inputs(tmp_path, capsys):
     frames = tmp_path / "frames"
-    shutil.copytree(DEMO_FRAMES, frames)
+    shutil.copytree(TINY_FRAMES, frames)
     before = sorted(os.listdir(frames))
     assert _reconstruct(frames, "--out", frames, "--force", "--max-frames", "4") == 2
     assert "contains" in capsys.readouterr().err

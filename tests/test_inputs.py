@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 
 from media import write_mp4, write_png
-from stac_jax.cli import DEMO_FRAMES
+from stac_jax.cli import TINY_FRAMES
 from stac_jax.inputs import InputError, as_frames, open_source
 from stac_jax.io import list_images, load_images, read_rgb
 
-SAMPLES = list_images(DEMO_FRAMES)  # 8 frames of 56x70
+SAMPLES = list_images(TINY_FRAMES)  # 8 frames of 56x70
 
 
 def _sample_rgb() -> np.ndarray:
@@ -20,8 +20,8 @@ def _sample_rgb() -> np.ndarray:
 
 
 def test_folder_glob_and_list_give_the_same_frames():
-    by_dir = open_source(DEMO_FRAMES)
-    by_glob = open_source(os.path.join(DEMO_FRAMES, "frame_*.png"))
+    by_dir = open_source(TINY_FRAMES)
+    by_glob = open_source(os.path.join(TINY_FRAMES, "frame_*.png"))
     by_list = open_source(SAMPLES)
     assert by_dir.files == by_glob.files == by_list.files == tuple(SAMPLES)
     assert (len(by_dir), by_dir.height, by_dir.width, by_dir.uniform) == (8, 56, 70, True)
@@ -30,13 +30,13 @@ def test_folder_glob_and_list_give_the_same_frames():
 
 
 def test_start_stride_max_frames_select_images():
-    src = open_source(DEMO_FRAMES, start=1, stride=3, max_frames=2)
+    src = open_source(TINY_FRAMES, start=1, stride=3, max_frames=2)
     assert src.frame_ids == (1, 4) and src.files == (SAMPLES[1], SAMPLES[4])
     np.testing.assert_array_equal(next(src.iter_from(1)), read_rgb(SAMPLES[4]) / np.float32(255.0))
 
 
 @pytest.mark.parametrize("kwargs, message", [
-    ({"start": 8}, r"--start 8 is past the end of .*sample_frames \(8 frames\)"),
+    ({"start": 8}, r"--start 8 is past the end of .*tiny_frames \(8 frames\)"),
     ({"start": -1}, r"--start must be >= 0, got -1"),
     ({"stride": 0}, r"--stride must be >= 1, got 0"),
     ({"max_frames": 0}, r"--max-frames must be >= 1, got 0"),
@@ -44,7 +44,7 @@ def test_start_stride_max_frames_select_images():
 ])
 def test_bad_selection_flags_are_named(kwargs, message):
     with pytest.raises(InputError, match=message):
-        open_source(DEMO_FRAMES, **kwargs)
+        open_source(TINY_FRAMES, **kwargs)
 
 
 def test_missing_corrupt_and_empty_inputs_are_named(tmp_path):
@@ -106,7 +106,7 @@ def test_as_frames_accepts_load_images_output_paths_and_arrays():
     np.testing.assert_array_equal(from_batch[1], batch[1].transpose(1, 2, 0))
     from_paths = np.stack(list(as_frames(SAMPLES[:3])))  # /14 sizes are used as given, as a Session does
     np.testing.assert_array_equal(from_paths, _sample_rgb()[:3] / np.float32(255.0))
-    assert len(as_frames(DEMO_FRAMES)) == 8
+    assert len(as_frames(TINY_FRAMES)) == 8
     hwc = batch.transpose(0, 2, 3, 1)
     np.testing.assert_array_equal(np.stack(list(as_frames(hwc))), hwc)
     with pytest.raises(ValueError, match=r"\[N, H, W, 3\] or \[N, 3, H, W\]"):

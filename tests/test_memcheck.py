@@ -7,13 +7,13 @@ import pytest
 
 import stac_jax
 from stac_jax import memcheck
-from stac_jax.cli import DEMO_CHECKPOINT
+from stac_jax.cli import TINY_CHECKPOINT
 from stac_jax.step import StreamShape
 
 
 @pytest.fixture(scope="module")
 def model():
-    return stac_jax.load(DEMO_CHECKPOINT)
+    return stac_jax.load(TINY_CHECKPOINT)
 
 
 def test_cache_bytes_equals_what_init_allocates(model):

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import stac_jax
-from stac_jax.cli import DEMO_CHECKPOINT, DEMO_FRAMES
+from stac_jax.cli import TINY_CHECKPOINT, TINY_FRAMES
 from stac_jax.io import list_images, read_rgb
 from stac_jax.resume import ResumeError, check_frame_size
 
@@ -24,11 +24,11 @@ CASES = [  # (cache, chunk, frames): the README example's configurations (their 
 
 @pytest.fixture(scope="module")
 def model():
-    return stac_jax.load(DEMO_CHECKPOINT)
+    return stac_jax.load(TINY_CHECKPOINT)
 
 
 def _frames(n):
-    imgs = [read_rgb(p) for p in list_images(DEMO_FRAMES)]
+    imgs = [read_rgb(p) for p in list_images(TINY_FRAMES)]
     return [imgs[i % len(imgs)][:, ::-1] if i >= len(imgs) else imgs[i] for i in range(n)]  # 56x70
 
 

@@ -5,7 +5,7 @@ import math
 
 import pytest
 
-from stac_jax.cli import DEMO_CHECKPOINT, main
+from stac_jax.cli import TINY_CHECKPOINT, main
 from stac_jax.eval.datasets import DatasetName
 from stac_jax.eval.synthetic import write_dataset
 
@@ -24,7 +24,7 @@ def root(tmp_path_factory):
 def test_eval_cli_runs_end_to_end(root, cache, capsys):
     out = root / f"out_{cache.replace(':', '_')}"
     status = main(["eval", "--dataset", "7scenes", "--root", str(root / "7scenes"),
-                   "--checkpoint", DEMO_CHECKPOINT, "--cache", cache, "--stride", "1",
+                   "--checkpoint", TINY_CHECKPOINT, "--cache", cache, "--stride", "1",
                    "--size", "70", "--window", "42", "--out", str(out), "--no-progress"])
     assert status == 0
     saved = json.loads((out / "metrics.json").read_text())
@@ -49,7 +49,7 @@ def test_window_cache_holds_less_than_full(root):
 
 def test_missing_dataset_is_a_clear_cli_error(tmp_path, capsys):
     status = main(["eval", "--dataset", "nrgbd", "--root", str(tmp_path / "nothing"),
-                   "--checkpoint", DEMO_CHECKPOINT, "--cache", "full", "--out", str(tmp_path / "o"),
+                   "--checkpoint", TINY_CHECKPOINT, "--cache", "full", "--out", str(tmp_path / "o"),
                    "--no-progress"])
     assert status == 2
     assert "nothing" in capsys.readouterr().err
