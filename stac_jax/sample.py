@@ -3,6 +3,7 @@
     python -m stac_jax.sample frames                 # re-render stac_jax/assets/sample_frames/ (deterministic)
     python -m stac_jax.sample model EXPORT_DIR       # copy a trained export (stac_jax.train's final/) into
                                                      # stac_jax/assets/small_synthetic/, the default model
+    python -m stac_jax.sample readme out/demo/stats.json   # quote that run's error in README.md (from a checkout)
 
 The sample is `SAMPLE_FRAMES` frames of the randomised synthetic room of seed `SAMPLE_SEED`
 (`stac_jax.eval.synthetic.training.make_sequence`), a held-out seed (>= 10**6: never drawn in training), at
@@ -18,6 +19,7 @@ import json
 import os
 import shutil
 import sys
+import textwrap
 
 import numpy as np
 
@@ -104,6 +106,49 @@ def install_model(export_dir, dest=MODEL_DIR) -> dict:
     return meta
 
 
+README_START, README_END = "<!-- demo-error", "<!-- /demo-error -->"
+
+
+def readme_block(stats: dict) -> str:
+    """The README's quote of the first command's error (`stats`: its stats.json)."""
+    from stac_jax.ground_truth import report_lines
+
+    err = dict(stats["ground_truth"])
+    err["file"] = ".../stac_jax/assets/sample_frames/" + FILE_NAME
+    d, c, p = err["depth"], err["camera"], err["points"]
+    steps = read_model_steps(stats["checkpoint"])
+    met = [d["abs_rel"] <= 0.10, d["delta_125"] >= 0.90, c.get("ate_percent", float("inf")) <= 5.0]
+    verdict = ("meets all three" if all(met) else f"meets {sum(met)} of the three" if any(met) else "meets none")
+    prose = (f"That is depth AbsRel {d['abs_rel']:.3f} and δ<1.25 {d['delta_125']:.3f} after one scale for the whole "
+        f"sequence, camera ATE {c['ate_percent']:.1f}% of the {c['path_length_m']:.2f} m path after a Sim(3) "
+        f"alignment, and the point head's accuracy / completeness (Acc {p['acc_m']:.2f} m, Comp {p['comp_m']:.2f} m) "
+        f"after median scaling and ICP, for the model after {steps} training steps. Issue 8's targets for held-out "
+        f"sequences (AbsRel <= 0.10, δ<1.25 >= 0.90, ATE <= 5%): this sample {verdict}.")
+    return "\n".join(["```", *report_lines(err), "```", "", textwrap.fill(prose, 115, break_on_hyphens=False), ""])
+
+
+def read_model_steps(checkpoint) -> int | str:
+    from stac_jax.checkpoint import read_meta
+
+    return read_meta(checkpoint).get("training", {}).get("steps", "?")
+
+
+def update_readme(stats_path, readme: str = "README.md") -> None:
+    """Replace the README's quoted error (between its demo-error markers) with the run's of `stats_path`."""
+    with open(stats_path) as f:
+        stats = json.load(f)
+    if "ground_truth" not in stats:
+        raise ValueError(f"{stats_path} has no ground_truth: run `stac-jax reconstruct --out out/demo` first")
+    with open(readme) as f:
+        text = f.read()
+    i, j = text.find(README_START), text.find(README_END)
+    if i < 0 or j < i:
+        raise ValueError(f"{readme} has no {README_START} ... {README_END} markers")
+    i = text.index("\n", i) + 1
+    with open(readme, "w") as f:
+        f.write(text[:i] + readme_block(stats) + "\n" + text[j:])
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m stac_jax.sample", description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="what", required=True)
@@ -115,6 +160,9 @@ def main(argv=None) -> int:
     m = sub.add_parser("model", help="install a trained export as the bundled default model")
     m.add_argument("export", help="a stac-jax checkpoint directory, e.g. a training run's final/")
     m.add_argument("--out", default=MODEL_DIR)
+    r = sub.add_parser("readme", help="quote a run's error on the sample in README.md (run from the repository)")
+    r.add_argument("stats", help="stats.json of `stac-jax reconstruct --out out/demo`")
+    r.add_argument("--readme", default="README.md")
     args = ap.parse_args(argv)
     try:
         if args.what == "frames":
@@ -122,6 +170,9 @@ def main(argv=None) -> int:
             total = sum(os.path.getsize(p) for p in paths)
             print(f"wrote {len(paths) - 1} frames and {FILE_NAME} to {args.out} ({total / 1024:.0f} KiB, seed "
                   f"{args.seed})")
+        elif args.what == "readme":
+            update_readme(args.stats, args.readme)
+            print(f"updated {args.readme} from {args.stats}")
         else:
             meta = install_model(args.export, args.out)
             print(f"installed {args.export} as {args.out} ({_tree_bytes(args.out) / 2**20:.1f} MiB): "
