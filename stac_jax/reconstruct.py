@@ -6,8 +6,9 @@ memory); results go into a temporary folder renamed on success (`export/outdir.p
 `points.ply`, `trajectory.txt` (TUM, camera-to-world), `sparse/0/*.txt` (COLMAP), `scene.glb`, `preview.png` and
 `stats.json`. With a ground truth (`--ground-truth FILE`, or the input folder's `ground_truth.npz`, which the
 bundled sample has; checked against the frames up front) `stats.json` also holds the error against it
-(`stac_jax.ground_truth`; this reads every frame's depth and points back, 16 bytes a pixel). Every `checkpoint_every` frames (at a chunk boundary) the session, the accumulator and the
-progress are checkpointed into the temporary folder, so `resume=True` continues a killed run bit for bit.
+(`stac_jax.ground_truth`; this reads every frame's depth and points back, 16 bytes a pixel). Every
+`checkpoint_every` frames (at a chunk boundary) the session, the accumulator and the progress are checkpointed
+into the temporary folder, so `resume=True` continues a killed run bit for bit.
 """
 from __future__ import annotations
 
@@ -26,9 +27,9 @@ from stac_jax.export.colmap import finite_intrinsics, write_colmap
 from stac_jax.export.frames import read_cameras, read_frame, write_frame
 from stac_jax.export.outdir import OutputDir
 from stac_jax.export.points import PointAccumulator
-from stac_jax.ground_truth import find_ground_truth, load_ground_truth, match_frames, score
 from stac_jax.export.preview import write_preview
 from stac_jax.export.scene import write_glb
+from stac_jax.ground_truth import find_ground_truth, load_ground_truth, match_frames, score
 from stac_jax.inputs import open_source
 from stac_jax.io import write_ply, write_tum
 from stac_jax.memcheck import check_cache_fits
