@@ -198,7 +198,9 @@ def _camera_error(gt: GroundTruth, pred_extrinsic: np.ndarray) -> dict:
     gt_c2w = gt.camera_to_world
     centres = gt_c2w[:, :3, 3]
     length = float(np.sum(np.linalg.norm(np.diff(centres, axis=0), axis=1)))
-    out = {"path_length_m": length}
+    # the ATE of a prediction without motion (every centre at one point; Sim(3) puts it at the GT centroid)
+    static = float(np.sqrt(np.mean(np.sum((centres - centres.mean(axis=0)) ** 2, axis=1))))
+    out = {"path_length_m": length, "ate_no_motion_m": static}
     if gt.frames < 3:
         return {**out, "skipped": f"needs at least 3 frames, got {gt.frames}"}
     pred_c2w = camera_to_world(pred_extrinsic)
@@ -208,8 +210,7 @@ def _camera_error(gt: GroundTruth, pred_extrinsic: np.ndarray) -> dict:
         m = pose_metrics(gt_c2w, pred_c2w)
         out.update(ate_m=m.ate, rpe_trans_m=m.rpe_trans, rpe_rot_deg=m.rpe_rot)
     except ValueError:  # predicted centres (nearly) coincide: the best Sim(3) shrinks them to the GT centroid
-        ate = float(np.sqrt(np.mean(np.sum((centres - centres.mean(axis=0)) ** 2, axis=1))))
-        out.update(ate_m=ate, rpe_trans_m=float("nan"), rpe_rot_deg=float("nan"), degenerate=True)
+        out.update(ate_m=static, rpe_trans_m=float("nan"), rpe_rot_deg=float("nan"), degenerate=True)
     out["ate_percent"] = 100.0 * out["ate_m"] / length if length > 0 else float("nan")
     return out
 
@@ -254,7 +255,7 @@ def report_lines(err: dict) -> list[str]:
         note = "; the predicted centres coincide" if c.get("degenerate") else ""
         lines.append(f"  camera  ATE {c['ate_m']:.3f} m = {c['ate_percent']:.1f}% of the {c['path_length_m']:.2f} m "
                      f"path  RPE {c['rpe_trans_m']:.3f} m / {c['rpe_rot_deg']:.2f} deg per frame "
-                     f"(Sim(3)-aligned{note})")
+                     f"(Sim(3)-aligned{note}; no motion would score {c['ate_no_motion_m']:.3f} m)")
     if "skipped" in p:
         lines.append(f"  points  not scored: {p['skipped']}")
     else:

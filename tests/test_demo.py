@@ -115,6 +115,11 @@ def test_the_truth_itself_scores_zero_and_noise_scores_what_the_metrics_say():
     assert exact["depth"]["abs_rel"] < 1e-6 and exact["depth"]["delta_125"] == 1.0
     assert exact["camera"]["ate_m"] < 1e-4 and exact["camera"]["rpe_rot_deg"] < 1e-2
     assert exact["points"]["acc_m"] < 1e-4 and exact["points"]["comp_m"] < 1e-4
+    still = score(gt, s * gt.depth, np.nan_to_num(s * pts), np.repeat(ext[:1], gt.frames, axis=0))  # no motion
+    centres = c2w[:, :3, 3]
+    no_motion = np.sqrt(np.mean(np.sum((centres - centres.mean(axis=0)) ** 2, axis=1)))
+    assert still["camera"]["degenerate"] and still["camera"]["ate_m"] == pytest.approx(no_motion) and no_motion > 1.0
+    assert exact["camera"]["ate_no_motion_m"] == pytest.approx(no_motion)
     rng = np.random.default_rng(0)
     noisy_depth = gt.depth * rng.uniform(0.8, 1.2, gt.depth.shape)
     noisy = score(gt, noisy_depth, np.nan_to_num(s * pts), ext)
