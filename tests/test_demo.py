@@ -2,7 +2,8 @@
 
 * The bundled checkpoint is the `small` architecture at 112 px, fits the repository, says how it was trained,
   and on a held-out sequence that is not the sample (seed `OTHER_SEED`) beats the same architecture freshly
-  initialised (`init_params(config, 0)`: the trained run's own step-0 weights) in depth AbsRel, δ<1.25 and ATE.
+  initialised (`init_params(config, 0)`: the trained run's own step-0 weights) by a margin in depth AbsRel,
+  δ<1.25 and point Acc (one test) and in ATE (another: the 650-step model of 2026-12-15 fails it).
 * The sample and its ground truth are what `python -m stac_jax.sample frames` renders (not stale), from a
   held-out seed.
 * The error `reconstruct` reports is the evaluation code's on the frames it wrote (with --stride, so the
@@ -71,19 +72,32 @@ def test_the_shipped_checkpoint_is_the_trained_small_model(shipped):
     assert (training["config"]["data"]["height"], training["config"]["data"]["width"]) == (SAMPLE_SIZE,) * 2
 
 
-def test_the_shipped_model_beats_its_initialisation_on_a_held_out_sequence(shipped):
+@pytest.fixture(scope="module")
+def held_out_scores(shipped):
+    """(trained, fresh) error on the held-out sequence `OTHER_SEED`, 16 frames as the sample."""
     assert OTHER_SEED >= HELD_OUT_START and OTHER_SEED != SAMPLE_SEED
     seq = make_sequence(OTHER_SEED, SAMPLE_FRAMES, SAMPLE_SIZE, SAMPLE_SIZE)
     truth = _truth_of(seq)
     fresh = Model(init_params(shipped.config, 0), shipped.config, shipped.kind)
-    trained, random = (score(truth, **{k: v for k, v in zip(("pred_depth", "pred_points", "pred_extrinsic"),
-                                                              _stream(m, seq.images).values())})
-                       for m in (shipped, fresh))
-    print("trained", json.dumps(trained), "\nfresh", json.dumps(random))
-    # better by a margin (the margins were fixed before the final model was scored)
-    assert trained["depth"]["abs_rel"] < 0.9 * random["depth"]["abs_rel"]
-    assert trained["depth"]["delta_125"] > random["depth"]["delta_125"] + 0.05
-    assert trained["camera"]["ate_m"] < 0.9 * random["camera"]["ate_m"]
+    out = []
+    for m in (shipped, fresh):
+        pred = _stream(m, seq.images)
+        out.append(score(truth, pred["depth"], pred["world_points"], pred["extrinsic"]))
+    print("trained", json.dumps(out[0]), "\nfresh", json.dumps(out[1]))
+    return out
+
+
+# better by a margin (10% of AbsRel, Acc and ATE, 0.05 of δ<1.25), fixed before the final model was scored
+def test_the_shipped_model_beats_its_initialisation_in_depth_and_points(held_out_scores):
+    trained, fresh = held_out_scores
+    assert trained["depth"]["abs_rel"] < 0.9 * fresh["depth"]["abs_rel"]
+    assert trained["depth"]["delta_125"] > fresh["depth"]["delta_125"] + 0.05
+    assert trained["points"]["acc_m"] < 0.9 * fresh["points"]["acc_m"]
+
+
+def test_the_shipped_model_beats_its_initialisation_in_camera_trajectory(held_out_scores):
+    trained, fresh = held_out_scores
+    assert trained["camera"]["ate_m"] < 0.9 * fresh["camera"]["ate_m"]
 
 
 def test_the_sample_is_what_the_script_renders_from_a_held_out_seed():
