@@ -95,6 +95,11 @@ def test_the_shipped_model_beats_its_initialisation_in_depth_and_points(held_out
     assert trained["points"]["acc_m"] < 0.9 * fresh["points"]["acc_m"]
 
 
+def test_the_shipped_model_beats_its_initialisation_in_camera_rotation(held_out_scores):
+    trained, fresh = held_out_scores  # what the camera head did learn (16 vs 33 degrees per frame, measured)
+    assert trained["camera"]["rpe_rot_deg"] < 0.75 * fresh["camera"]["rpe_rot_deg"]
+
+
 @pytest.mark.xfail(strict=True, reason="issue 8: the shipped 650-step model has not learnt camera translation "
                    "(held-out ATE 1.56 m vs 1.58 m at its initialisation; no motion: 1.78 m). Strict: a model "
                    "that passes this turns the xfail into a failure, so this marker must then be removed.")

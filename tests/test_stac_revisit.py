@@ -3,8 +3,6 @@
 far apart (A, B, C), so which voxel each retrieved token came from is known."""
 from __future__ import annotations
 
-from typing import NamedTuple
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -14,6 +12,7 @@ import stac_jax
 from stac_jax.cache.stac import StacPolicy, count_revisits, mark_first_seen
 from stac_jax.config import CameraCacheMode, ModelConfig
 from stac_jax.step import StreamShape
+from tests.test_stac_policy import FakeOut  # the ModelOut fields the policy update reads
 
 CFG = ModelConfig.tiny()
 L, H, D = CFG.depth, CFG.num_heads, CFG.head_dim
@@ -21,18 +20,6 @@ HH, WW = 56, 70  # 4 x 5 patches
 P = CFG.tokens_per_frame(HH, WW)
 VOXEL = 0.5
 A, B, C = (0.1, 0.1, 0.1), (3.1, 0.1, 0.1), (0.1, 3.1, 0.1)  # 6 voxels apart: outside each other's radius
-
-
-class FakeOut(NamedTuple):
-    """The ModelOut fields the policy update reads."""
-
-    agg_k: jnp.ndarray
-    agg_v: jnp.ndarray
-    agg_colsum: jnp.ndarray
-    world_points: jnp.ndarray
-    world_points_conf: jnp.ndarray
-    cam_k: jnp.ndarray
-    cam_v: jnp.ndarray
 
 
 def fake_out(cache, places, rng):
