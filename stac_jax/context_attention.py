@@ -31,7 +31,7 @@ from jax import lax
 
 from pallas_kernels.reference import matmul_precision
 
-SCORE_BYTES = 2 * 2 ** 20  # one block's float32 score matrix [B, H, T, key_block] should stay in L2 (CPU)
+SCORE_BYTES = 8 * 2 ** 20  # one block's float32 score matrix [B, H, T, key_block] (CPU: bigger blocks, fewer loop trips)
 MAX_KEY_BLOCK = 2048
 MIN_KEY_BLOCK = 128
 
@@ -71,7 +71,9 @@ def filled_length(bias) -> jnp.ndarray:
 
 def key_block_size(b: int, h: int, t: int, c: int) -> int:
     """Keys per block: the largest power of two whose score matrix [B, H, T, block] fits SCORE_BYTES, kept in
-    [MIN_KEY_BLOCK, MAX_KEY_BLOCK] and <= C. (Measured on the 2-core CPU, issue-13 sizes: 512 beats 2048.)"""
+    [MIN_KEY_BLOCK, MAX_KEY_BLOCK] and <= C. Measured on the quiet 2-core CPU (bench/cache_attention_cpu.py):
+    at the issue-13 sizes (H 4, T 197) 2048-key blocks take 0.65-0.75x the wall time of 512 (each loop trip is
+    ~12 synchronised ops, so fewer, larger trips win); at the released chunk (H 16, T 4164) 128-2048 are equal."""
     fit = max(1, SCORE_BYTES // (4 * b * h * t))
     pow2 = 1 << (fit.bit_length() - 1)
     return int(max(1, min(c, MAX_KEY_BLOCK, max(MIN_KEY_BLOCK, pow2))))

@@ -135,7 +135,7 @@ def test_filled_length_and_block_size():
     bias = jnp.full((2, 3, 10), -jnp.inf).at[1, 2, 6].set(0.0).at[0, 0, 2].set(1.0)
     assert int(filled_length(bias)) == 7
     assert int(filled_length(jnp.full((1, 1, 4), -jnp.inf))) == 0
-    assert key_block_size(1, 4, 197, 59100) == 512  # the issue-13 benchmark: 1.6 MB of scores per block
+    assert key_block_size(1, 4, 197, 59100) == 2048  # the issue-13 benchmark: 6.4 MB of scores per block
     assert key_block_size(1, 1, 8, 59100) == 2048  # few queries: the largest block
     assert key_block_size(1, 16, 4 * 1041, 13 * 1041) == 128  # released chunk of 4: the score budget binds
     assert key_block_size(1, 1, 1, 50) == 50  # never more than the cache
