@@ -118,6 +118,32 @@ def test_regression_loss_matches_plain_reference():
                                rtol=1e-5)
 
 
+def test_exact_zero_residual_has_a_finite_gradient():
+    # the shipped run's skipped updates: a prediction equal to the ground truth at one pixel (depth: bit for bit)
+    rng = np.random.default_rng(1)
+    gt = jnp.asarray(rng.uniform(0.5, 2.0, (2, 6, 5, 1)), jnp.float32)
+    # frame 0 exact everywhere but at one pixel, frame 1 off everywhere but at one pixel
+    pred = gt.at[0, 2, 3, 0].add(0.3).at[1].add(0.1).at[1, 4, 1, 0].set(gt[1, 4, 1, 0])
+    mask = jnp.ones((2, 6, 5), bool)
+    conf = jnp.full((2, 6, 5), 1.5, jnp.float32)
+
+    def objective(p):
+        parts = losses.regression_loss(p, gt, mask, conf, losses.LossConfig())
+        return parts["conf"] + parts["reg"] + parts["grad"]
+
+    value, grad = jax.value_and_grad(objective)(pred)
+    assert np.isfinite(float(value)) and np.isfinite(np.asarray(grad)).all()
+    want = _reference_regression(np.asarray(pred, np.float64), np.asarray(gt, np.float64), np.asarray(mask),
+                                 np.asarray(conf, np.float64))
+    np.testing.assert_allclose(float(value), want["conf"] + want["reg"] + want["grad"], rtol=1e-5)
+    # and away from the zero the gradient is the plain norm's
+    plain = jax.grad(lambda p: jnp.sum(jnp.linalg.norm(p - gt, axis=-1) * 0.7))(pred)
+    safe = jax.grad(lambda p: jnp.sum(losses.safe_norm(p - gt) * 0.7))(pred)
+    keep = np.asarray(jnp.abs(pred - gt)[..., 0] > 0)
+    np.testing.assert_allclose(np.asarray(safe)[keep], np.asarray(plain)[keep], rtol=1e-6)
+    assert np.asarray(safe)[..., 0][~keep].tolist() == [0.0] * int((~keep).sum())
+
+
 def test_train_step_lowers_loss_on_fixed_batch():
     _, step = train_step_for(CFG)
     params, state = fresh_state(CFG)

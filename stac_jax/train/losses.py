@@ -51,9 +51,20 @@ def gradient_loss(diff, mask, conf, gamma: float, alpha: float):
     return (jnp.sum(lx) + jnp.sum(ly)) / jnp.maximum(jnp.sum(m) * diff.shape[-1], 1.0)
 
 
+def safe_norm(x, axis: int = -1):
+    """‖x‖ along `axis` with gradient 0 (not NaN) where x is exactly 0.
+
+    `jnp.linalg.norm`'s gradient x/‖x‖ is 0/0 = NaN at a zero residual, which happens on real batches: a predicted
+    depth that equals the float32 ground truth bit for bit at one pixel of ~10⁵ made the shipped run's 8 skipped
+    updates (tests/test_train.py)."""
+    sq = jnp.sum(jnp.square(x), axis=axis)
+    nonzero = sq > 0
+    return jnp.where(nonzero, jnp.sqrt(jnp.where(nonzero, sq, 1.0)), 0.0)
+
+
 def regression_loss(pred, gt, mask, conf, cfg: LossConfig) -> dict:
     """pred, gt [N, H, W, C]; mask, conf [N, H, W] -> {'conf', 'reg', 'grad'} scalars."""
-    err = jnp.linalg.norm(pred - gt, axis=-1)  # [N, H, W]
+    err = safe_norm(pred - gt, axis=-1)  # [N, H, W]
     conf_term = cfg.gamma * err * conf - cfg.alpha * jnp.log(conf)
     diff = pred - gt
     grad = 0.0
