@@ -1,9 +1,13 @@
 """Training batches: synthetic sequences with VGGT-normalised ground truth, in a deterministic order.
 
-Normalisation (as VGGT's training does): the scene is expressed in the first camera's frame (its extrinsic
-becomes identity) and divided by the mean distance of the valid world points to that camera, so the average
-point sits at distance 1. Depths and camera translations are divided by the same scale. The released models
-were trained on this normalisation, which is what STAC's voxel size 0.05 is measured in.
+Normalisation: the scene is expressed in the first camera's frame (its extrinsic becomes identity) and divided
+by the mean distance of valid points to that camera; depths and camera translations by the same scale.
+VGGT's training takes the mean over every frame's points (`scale_from="all"`), which a frame-causal model cannot
+know when it predicts frame i < S − 1: on these rooms that unit differs from the first frame's by 12% on average
+(|log ratio|, 0.69–1.10×), an error the targets of every frame carry and no causal model can remove. The
+default (`scale_from="first"`) takes the mean over the first frame's valid points only, which the model sees
+before it predicts anything, so the targets of frames [0, k) depend on frames [0, k) only (tested). The unit is
+still "mean point distance ≈ 1", what STAC's voxel size 0.05 is measured in.
 
 The batch of step i is a pure function of (base seed, i): a killed run that resumes at step i sees the same
 data as an uninterrupted one.
@@ -30,6 +34,9 @@ class Batch(NamedTuple):
     scale: np.ndarray  # [B] metres per normalised unit
 
 
+SCALE_FROM = ("first", "all")
+
+
 @dataclasses.dataclass(frozen=True)
 class DataConfig:
     batch: int = 1
@@ -37,8 +44,11 @@ class DataConfig:
     height: int = 112
     width: int = 112
     seed: int = 0  # base of the deterministic sequence order
+    scale_from: str = "first"  # normalisation unit: mean point distance of the "first" frame or of "all" frames
 
     def __post_init__(self):
+        if self.scale_from not in SCALE_FROM:
+            raise ValueError(f"scale_from must be one of {SCALE_FROM}, got {self.scale_from!r}")
         for name in ("batch", "frames", "height", "width"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -55,12 +65,15 @@ def extri_intri_to_pose_encoding(extrinsic: np.ndarray, intrinsic: np.ndarray, h
     return np.concatenate([extrinsic[:, :3, 3], quats, fov_h[:, None], fov_w[:, None]], axis=-1).astype(np.float32)
 
 
-def normalise(seq: TrainSequence):
-    """-> (depth, world points, extrinsics [S, 3, 4], scale): first camera = identity, mean point distance 1."""
+def normalise(seq: TrainSequence, scale_from: str = "first"):
+    """-> (depth, world points, extrinsics [S, 3, 4], scale): first camera = identity, mean distance 1 of the valid
+    points of the first frame (`scale_from="first"`, causal) or of all frames ("all", VGGT's)."""
+    if scale_from not in SCALE_FROM:
+        raise ValueError(f"scale_from must be one of {SCALE_FROM}, got {scale_from!r}")
     r0, t0 = seq.extrinsic[0, :, :3].astype(np.float64), seq.extrinsic[0, :, 3].astype(np.float64)
     pts = seq.world_points.astype(np.float64) @ r0.T + t0  # world -> first camera
     dist = np.linalg.norm(pts, axis=-1)
-    scale = float(dist[seq.valid].mean())
+    scale = float(dist[:1][seq.valid[:1]].mean() if scale_from == "first" else dist[seq.valid].mean())
     if not np.isfinite(scale) or scale <= 0:
         raise ValueError(f"sequence {seq.seed}: no valid points to normalise")
     c2w0 = np.eye(4)
@@ -82,7 +95,7 @@ def make_batch(cfg: DataConfig, step: int, split: Split = Split.TRAIN) -> Batch:
     parts = []
     for slot in range(cfg.batch):
         seq = make_sequence(sequence_seed(cfg, step, slot, split), cfg.frames, cfg.height, cfg.width)
-        depth, pts, extr, scale = normalise(seq)
+        depth, pts, extr, scale = normalise(seq, cfg.scale_from)
         pose = extri_intri_to_pose_encoding(extr, seq.intrinsic, (cfg.height, cfg.width))
         parts.append((seq.images, depth, pts, seq.valid, pose, np.float32(scale)))
     return Batch(*(np.stack(x) for x in zip(*parts)))

@@ -1,5 +1,7 @@
 """Randomised synthetic training sequences: deterministic per seed, varied across seeds, exact ground truth,
 a held-out split; the VGGT normalisation and pose encoding of `stac_jax.train.data`."""
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -61,7 +63,12 @@ def test_normalisation_first_camera_identity_mean_distance_one():
     seq = make_sequence(9, S, HH, WW)
     depth, pts, extr, scale = normalise(seq)
     np.testing.assert_allclose(extr[0], np.eye(3, 4), atol=1e-6)
-    np.testing.assert_allclose(np.linalg.norm(pts, axis=-1).mean(), 1.0, rtol=1e-5)
+    np.testing.assert_allclose(np.linalg.norm(pts[0], axis=-1).mean(), 1.0, rtol=1e-5)  # the first frame's
+    _, pts_all, _, scale_all = normalise(seq, "all")  # VGGT's: every frame's points
+    np.testing.assert_allclose(np.linalg.norm(pts_all, axis=-1).mean(), 1.0, rtol=1e-5)
+    assert abs(scale_all / scale - 1) > 1e-3
+    with pytest.raises(ValueError, match="scale_from"):
+        normalise(seq, "last")
     np.testing.assert_allclose(depth, seq.depth / scale, rtol=1e-6)
     for i in range(S):  # normalised depth + cameras still unproject to the normalised points
         np.testing.assert_allclose(unproject(depth[i], extr[i], seq.intrinsic[i]), pts[i], atol=1e-4)
@@ -85,3 +92,13 @@ def test_camera_paths_range_from_short_arcs_to_closed_loops():
         swept.append(abs(polar[-1] - polar[0]))
     # video-like arcs, and loops whose last view comes back to within ~70° of the first (a revisit)
     assert min(swept) < np.pi / 2 and max(swept) > 1.6 * np.pi
+
+
+def test_normalised_targets_are_causal():
+    # a frame-causal model predicts frame i from frames <= i: its targets must not depend on later frames
+    seq = make_sequence(12, S, HH, WW)
+    for k in (1, 3):
+        head = dataclasses.replace(seq, **{f: getattr(seq, f)[:k] for f in
+                                           ("images", "depth", "world_points", "valid", "extrinsic", "intrinsic")})
+        for whole, part in zip(normalise(seq)[:3], normalise(head)[:3]):
+            np.testing.assert_array_equal(whole[:k], part)
