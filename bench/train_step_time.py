@@ -1,9 +1,15 @@
 """Training step time per model size on this machine (a few steps each, not training to convergence).
 
     PYTHONPATH=. python bench/train_step_time.py --sizes tiny small base --frames 8 --height 112 --width 112
+    PYTHONPATH=. python bench/train_step_time.py --sizes small --compare scan masked --steps 4
 
 Prints and saves bench/out/train_step_time.json: per size the parameter count, compile time, the median of
 `--steps` timed steps (after one warm-up step), and the synthetic generator's frames/s at the same frame size.
+
+`--compare A B ...` times the training forward's methods (train/forward.py) side by side in this one process:
+every variant is compiled first, then step i of every variant runs before step i + 1 of any (interleaved), on
+the same batches from the same initial state, so a machine shared with other work distorts them alike. Each
+step's wall time and this process's CPU time (all threads, `time.process_time`) are recorded.
 """
 from __future__ import annotations
 
@@ -43,6 +49,32 @@ def time_size(size: ModelSize, data: DataConfig, steps: int, chunk: int, remat: 
             "losses": losses, "chunk": chunk, "remat": remat}
 
 
+def compare(size: ModelSize, data: DataConfig, steps: int, chunk: int, methods: list[str]) -> dict:
+    cfgs = {m: TrainConfig(size=size, data=data, optim=OptimConfig(warmup_steps=0), steps=1000, chunk=chunk,
+                           forward=m) for m in methods}
+    batches = [Batch(*(jnp.asarray(x) for x in make_batch(data, i))) for i in range(steps + 1)]
+    state, compiled, rows = {}, {}, {}
+    for m, cfg in cfgs.items():
+        _, step = train_step_for(cfg)
+        state[m] = fresh_state(cfg)
+        t0, c0 = time.perf_counter(), time.process_time()
+        compiled[m] = step.lower(*state[m], batches[0]).compile()
+        rows[m] = {"method": m, "compile_s": time.perf_counter() - t0, "compile_cpu_s": time.process_time() - c0,
+                   "step_s": [], "step_cpu_s": [], "losses": []}
+    for b in batches:  # interleaved: step i of every method before step i + 1
+        for m in methods:
+            t, c = time.perf_counter(), time.process_time()
+            params, opt, metrics = compiled[m](*state[m], b)
+            rows[m]["losses"].append(float(metrics["objective"]))  # blocks until done
+            rows[m]["step_s"].append(time.perf_counter() - t)
+            rows[m]["step_cpu_s"].append(time.process_time() - c)
+            state[m] = (params, opt)
+    for r in rows.values():
+        r["step_s_median"] = float(np.median(r["step_s"][1:]))
+        r["step_cpu_s_median"] = float(np.median(r["step_cpu_s"][1:]))
+    return {"size": size.value, "chunk": chunk, "methods": list(rows.values())}
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--sizes", nargs="+", default=["tiny", "small", "base"])
@@ -53,6 +85,8 @@ def main():
     ap.add_argument("--steps", type=int, default=3)
     ap.add_argument("--chunk", type=int, default=1)
     ap.add_argument("--remat", action="store_true")
+    ap.add_argument("--compare", nargs="+", default=None, metavar="METHOD",
+                    help="time these forward methods interleaved (e.g. scan masked) instead of the size survey")
     ap.add_argument("--out", default="bench/out/train_step_time.json")
     args = ap.parse_args()
     data = DataConfig(batch=args.batch, frames=args.frames, height=args.height, width=args.width)
@@ -61,6 +95,18 @@ def main():
     for s in range(n):
         make_sequence(s, args.frames, args.height, args.width)
     gen_fps = n * args.frames / (time.perf_counter() - t)
+    if args.compare:
+        rows = [compare(ModelSize(name), data, args.steps, args.chunk, args.compare) for name in args.sizes]
+        for row in rows:
+            for r in row["methods"]:
+                print(json.dumps({"size": row["size"], **{k: v for k, v in r.items() if k != "losses"}}), flush=True)
+        result = {"machine": f"{platform.machine()} {os.cpu_count()} cores (shared with other work)",
+                  "jax": jax.__version__, "data": data.__dict__, "compare": rows}
+        os.makedirs(os.path.dirname(args.out), exist_ok=True)
+        with open(args.out, "w") as f:
+            json.dump(result, f, indent=1)
+        print(f"wrote {args.out}")
+        return
     rows = []
     for name in args.sizes:
         row = time_size(ModelSize(name), data, args.steps, args.chunk, args.remat)

@@ -126,14 +126,20 @@ def biased_attention(q, k, v, bias, *, scale=None, q_mask=None, return_colsum=Tr
                                    interpret=chosen is AttentionImpl.PALLAS_INTERPRET)
 
 
-def context_attention(q, own, ctx, *, impl: AttentionImpl = AttentionImpl.AUTO, key_block: int | None = None):
+def context_attention(q, own, ctx, *, impl: AttentionImpl = AttentionImpl.AUTO, key_block: int | None = None,
+                      own_mask=None):
     """Queries q [B, T, H, D] over their own keys `own = (k, v [B, N, H, D], bias [B, H, N])` and the cache `ctx`
     (a `CacheView`), attending only to the cache's filled blocks; returns out [B, T, H, D] (no lse, no colsum).
+
+    `own_mask` [T, N] bool or None (XLA_DENSE only): query t sees own key n only where it is True (the
+    training forward's block-causal mask over a whole sequence, train/forward.py); the cache stays visible.
 
     See `stac_jax/context_attention.py`. XLA: blocked online softmax; Pallas: own keys first, then the cache,
     with the kernel's key loop stopped at N + the cache's filled length.
     """
     chosen = resolve_impl(impl)
+    if own_mask is not None and chosen is not AttentionImpl.XLA_DENSE:
+        raise ValueError(f"own_mask needs AttentionImpl.XLA_DENSE (the training path), got {chosen}")
     if chosen is AttentionImpl.XLA:
         return xla_context_attention(q, own, ctx, key_block=key_block)
     k_ctx, v_ctx, bias_ctx = ctx.layer_arrays()
@@ -142,7 +148,17 @@ def context_attention(q, own, ctx, *, impl: AttentionImpl = AttentionImpl.AUTO, 
     vals = jnp.concatenate([v_own, v_ctx.astype(v_own.dtype)], axis=1)
     bias = jnp.concatenate([bias_own.astype(jnp.float32), bias_ctx.astype(jnp.float32)], axis=-1)
     if chosen is AttentionImpl.XLA_DENSE:  # every key, empty slots masked by their -inf bias
-        out, _, _ = xla_biased_attention(q, keys, vals, bias, return_colsum=False)
+        if own_mask is not None:
+            b, t, h, _ = q.shape
+            n, c = k_own.shape[1], k_ctx.shape[1]
+            if tuple(own_mask.shape) != (t, n):
+                raise ValueError(f"own_mask must have shape [T, N] = {(t, n)}, got {tuple(own_mask.shape)}")
+            own_b = jnp.where(own_mask[None, None], bias_own.astype(jnp.float32)[:, :, None, :], -jnp.inf)
+            ctx_b = jnp.broadcast_to(bias_ctx.astype(jnp.float32)[:, :, None, :], (b, h, t, c))
+            bias = jnp.concatenate([own_b, ctx_b], axis=-1)  # [B, H, T, N + C] dense
+        # one dense block (no query chunking): the training path differentiates it, and a chunked scan's
+        # backward stores every chunk's residuals anyway
+        out, _, _ = xla_biased_attention(q, keys, vals, bias, return_colsum=False, query_chunk=None)
         return out
     kv_len = k_own.shape[1] + filled_length(bias_ctx)
     out, _, _ = pallas_biased_attention(q, keys, vals, bias, return_colsum=False, kv_len=kv_len,

@@ -35,9 +35,9 @@ MICRO = model_config(ModelSize.MICRO, img_size=H)
 
 
 @functools.lru_cache(maxsize=None)
-def _forward(chunk: int):
+def _forward(chunk: int, method: str = "masked"):
     model = CausalVGGT(MICRO, attention=AttentionImpl.XLA_DENSE)  # the training model (differentiable)
-    return jax.jit(lambda params, images: causal_forward(model, params, images, chunk))
+    return jax.jit(lambda params, images: causal_forward(model, params, images, chunk, method=method))
 
 
 def _sensitive_params(seed=0):
@@ -54,24 +54,44 @@ def _stream(params, frames, chunk):
             for k in ("depth", "depth_conf", "world_points", "world_points_conf", "pose_enc")}
 
 
-def test_training_forward_equals_streaming_and_is_causal():
+@pytest.mark.parametrize("method", ["masked", "scan"])
+def test_training_forward_equals_streaming_and_is_causal(method):
     frames = make_batch(DataConfig(batch=1, frames=4, height=H, width=W), 0, Split.HELD_OUT).images  # [1, 4, H, W, 3]
     params = _sensitive_params()
-    out = _forward(2)(params, jnp.asarray(frames))
+    fwd = _forward(2, method)
+    out = fwd(params, jnp.asarray(frames))
     streamed = _stream(params, frames[0], chunk=2)
     for name, ref in streamed.items():
         np.testing.assert_allclose(np.asarray(getattr(out, name))[0], ref, rtol=2e-4, atol=2e-4, err_msg=name)
-    # causality: changing the last chunk leaves the first chunk's outputs unchanged, and changes its own
+    # causality: changing the last chunk leaves the first chunk's outputs unchanged (bit for bit in the scan;
+    # the masked pass adds exact zeros of the masked keys), and changes its own
     changed = frames.copy()
     changed[:, 2:] = changed[:, 2:][..., ::-1]
-    out2 = _forward(2)(params, jnp.asarray(changed))
-    np.testing.assert_array_equal(np.asarray(out2.world_points)[:, :2], np.asarray(out.world_points)[:, :2])
+    out2 = fwd(params, jnp.asarray(changed))
+    np.testing.assert_allclose(np.asarray(out2.world_points)[:, :2], np.asarray(out.world_points)[:, :2],
+                               rtol=0, atol=1e-6 if method == "masked" else 0)
+    np.testing.assert_allclose(np.asarray(out2.pose_enc)[:, :2], np.asarray(out.pose_enc)[:, :2],
+                               rtol=0, atol=1e-6 if method == "masked" else 0)
     assert np.abs(np.asarray(out2.world_points)[:, 2:] - np.asarray(out.world_points)[:, 2:]).max() > 1e-2
     # and frame 1 sees frame 0 (same chunk), so the test above would catch a missing cache
     changed0 = frames.copy()
     changed0[:, 0] = changed0[:, 0][..., ::-1]
-    out3 = _forward(2)(params, jnp.asarray(changed0))
+    out3 = fwd(params, jnp.asarray(changed0))
     assert np.abs(np.asarray(out3.world_points)[:, 2:] - np.asarray(out.world_points)[:, 2:]).max() > 1e-3
+
+
+def test_masked_forward_refuses_what_it_cannot_do():
+    model = CausalVGGT(MICRO, attention=AttentionImpl.XLA)  # the streaming attention has no own-key mask
+    images = jnp.zeros((1, 4, H, W, 3))
+    with pytest.raises(ValueError, match="XLA_DENSE"):
+        causal_forward(model, init_params(MICRO, 0), images, 2)
+    dense = CausalVGGT(MICRO, attention=AttentionImpl.XLA_DENSE)
+    with pytest.raises(ValueError, match="multiple"):
+        causal_forward(dense, init_params(MICRO, 0), images, 3)
+    with pytest.raises(ValueError, match="method"):
+        causal_forward(dense, init_params(MICRO, 0), images, 2, method="loop")
+    with pytest.raises(ValueError, match="remat"):
+        TrainConfig(remat=True)
 
 
 def _reference_regression(pred, gt, mask, conf, gamma=1.0, alpha=0.2, scales=4):

@@ -17,7 +17,7 @@ from stac_jax.attention import AttentionImpl
 from stac_jax.config import ModelConfig
 from stac_jax.context_attention import CacheView, KVLayout
 from stac_jax.model.encoder import DinoEncoder, normalize_images
-from stac_jax.model.layers import F32, Block
+from stac_jax.model.layers import F32, Block, block_index
 
 
 class GlobalContext(NamedTuple):
@@ -57,7 +57,7 @@ class AggregatorLayer(nn.Module):
     kv_layout: KVLayout = KVLayout.TOKEN_MAJOR  # of the context's k, v
 
     @nn.compact
-    def __call__(self, carry, pos, pos_global, context: GlobalContext, token_valid):
+    def __call__(self, carry, pos, pos_global, context: GlobalContext, token_valid, own_mask):
         cfg = self.cfg
         b, s = self.shape
         c = cfg.embed_dim
@@ -69,7 +69,7 @@ class AggregatorLayer(nn.Module):
         ctx = CacheView(context.k, context.v, context.bias, i, self.kv_layout)  # blocks read straight from [L, ...]
         g, (k, v), colsum = Block(c, cfg.num_heads, cfg.mlp_ratio, 1e-5, True, cfg.rope_freq, self.dtype, self.impl,
                                   name="global_blocks")(tokens.reshape(b, s * p, c), pos_global, ctx,
-                                                        self.need_colsum, token_valid)
+                                                        self.need_colsum, token_valid, own_mask)
         slot_of = np.full(cfg.depth, len(self.keep), np.int32)
         slot_of[list(self.keep)] = np.arange(len(self.keep), dtype=np.int32)
         out = jnp.concatenate([frame_out, g.reshape(b, s, p, c)], axis=-1)  # [B, S, P, 2C]
@@ -85,10 +85,13 @@ class Aggregator(nn.Module):
 
     @nn.compact
     def __call__(self, images, is_first, context: GlobalContext, need_colsum: bool = False,
-                 frame_valid=None, keep_layers: tuple | None = None) -> AggregatorOut:
+                 frame_valid=None, keep_layers: tuple | None = None, causal_block: int | None = None) -> AggregatorOut:
         """images [B, S, H, W, 3] in [0, 1]; is_first [B, S] bool: frame uses the first-frame token slot;
         frame_valid [B, S] bool or None: invalid frames are masked out as global keys and colsum queries;
-        keep_layers: the layer indices whose outputs `layers` holds (None: all); the others are None there.
+        keep_layers: the layer indices whose outputs `layers` holds (None: all); the others are None there;
+        causal_block: None (the chunk's frames see each other) or T: the chunk is cut into blocks of T frames and
+        a frame's global attention sees its own block and earlier ones only (besides the context), as if the
+        blocks had been streamed one after another (the training forward, train/forward.py).
 
         The layers run as one `nn.scan` over params stacked along L (model/stacking.py), so the compiled step
         holds one layer whatever the depth."""
@@ -112,13 +115,17 @@ class Aggregator(nn.Module):
         pos = patch_positions(h, w, cfg.patch_start_idx)  # [P, 2]
         pos_global = jnp.tile(pos, (s, 1))  # [S*P, 2]: no temporal position
         token_valid = None if frame_valid is None else jnp.repeat(frame_valid.astype(bool), p, axis=1)  # [B, S*P]
+        own_mask = None
+        if causal_block is not None:
+            block = np.repeat(block_index(s, causal_block), p)  # [S*P] causal block of each token
+            own_mask = jnp.asarray(block[None, :] <= block[:, None])  # [S*P, S*P] query sees key
 
         scan = nn.scan(AggregatorLayer, variable_axes={"params": 0}, split_rngs={"params": True},
-                       in_axes=(nn.broadcast,) * 4, length=cfg.depth)
+                       in_axes=(nn.broadcast,) * 5, length=cfg.depth)
         kept = jnp.zeros((len(keep) + 1, b, s, p, 2 * c), F32)
         (_, _, kept), (k, v, colsum) = scan(cfg, self.dtype, self.impl, (b, s), keep, need_colsum, self.kv_layout,
                                                   name="layers")(
-            (tokens, jnp.zeros((), jnp.int32), kept), pos, pos_global, context, token_valid)
+            (tokens, jnp.zeros((), jnp.int32), kept), pos, pos_global, context, token_valid, own_mask)
         layers = [None] * cfg.depth
         for j, layer in enumerate(keep):
             layers[layer] = kept[j]

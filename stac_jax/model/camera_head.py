@@ -7,7 +7,7 @@ import flax.linen as nn
 import jax.numpy as jnp
 
 from stac_jax.attention import AttentionImpl
-from stac_jax.model.layers import F32, Block, Mlp, layer_norm
+from stac_jax.model.layers import F32, Block, Mlp, block_index, layer_norm
 
 
 class CameraContext(NamedTuple):
@@ -38,10 +38,18 @@ class CameraHead(nn.Module):
     impl: AttentionImpl = AttentionImpl.AUTO
 
     @nn.compact
-    def __call__(self, cam_tokens, context: CameraContext, frame_valid=None) -> CameraOut:
+    def __call__(self, cam_tokens, context: CameraContext, frame_valid=None,
+                 causal_block: int | None = None) -> CameraOut:
         """cam_tokens [B, S, 2C] (camera token of each frame, last aggregator layer); frame_valid [B, S] bool or
-        None: invalid frames are masked out as keys of the trunk attention."""
+        None: invalid frames are masked out as keys of the trunk attention; causal_block None or T: a frame's
+        trunk attention sees only its own and earlier blocks of T frames of the chunk (besides the context)."""
         b, s, _ = cam_tokens.shape
+        own_mask = None
+        if causal_block is not None:
+            if self.shared_cache:
+                raise ValueError("causal_block is the training forward's; it has no shared camera cache")
+            blk = block_index(s, causal_block)
+            own_mask = jnp.asarray(blk[None, :] <= blk[:, None])  # [S, S] query frame sees key frame
         own_bias = (jnp.zeros((b, s), F32) if frame_valid is None
                     else jnp.where(frame_valid, 0.0, -jnp.inf).astype(F32))  # [B, S] the chunk's own keys
         hc = self.num_heads
@@ -71,7 +79,7 @@ class CameraHead(nn.Module):
                 else:
                     ck, cv, cb = context.k[it, l], context.v[it, l], context.bias[it]
                 bias = jnp.broadcast_to(cb[:, None, :], (b, hc, cb.shape[-1]))
-                x, (k, v), _ = block(x, None, (ck, cv, bias), token_valid=frame_valid)
+                x, (k, v), _ = block(x, None, (ck, cv, bias), token_valid=frame_valid, own_mask=own_mask)
                 it_k.append(k)
                 it_v.append(v)
             all_k.append(it_k)

@@ -10,6 +10,7 @@ from typing import Any
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from stac_jax.attention import AttentionImpl, biased_attention, context_attention
 from stac_jax.context_attention import CacheView
@@ -25,6 +26,14 @@ def layer_norm(eps: float, name: str, affine: bool = True) -> nn.LayerNorm:
 
 def gelu(x):
     return jax.nn.gelu(x, approximate=False)  # torch nn.GELU() is the exact erf form
+
+
+def block_index(s: int, causal_block: int) -> np.ndarray:
+    """[S] int: the causal block (of `causal_block` frames) of each of S frames; S must be a multiple."""
+    if isinstance(causal_block, bool) or not isinstance(causal_block, (int, np.integer)) or causal_block < 1 \
+            or s % causal_block:
+        raise ValueError(f"causal_block must be a positive divisor of the {s} frames, got {causal_block!r}")
+    return np.arange(s) // int(causal_block)
 
 
 class LayerScale(nn.Module):
@@ -82,6 +91,7 @@ class Attention(nn.Module):
     attend to the context and to x's own keys (bias 0), and the call also returns x's keys (post-norm, post-RoPE)
     and values for caching, and optionally the per-key column sums over [C + N]. `token_valid [B, N]` bool
     (context calls only) masks invalid tokens out as keys (bias -inf) and out of the column sums as queries.
+    `own_mask [N, N]` bool (context calls, XLA_DENSE only): query i sees own key j only where it is True.
     """
 
     dim: int
@@ -92,7 +102,7 @@ class Attention(nn.Module):
     impl: AttentionImpl = AttentionImpl.AUTO  # implementation of the context (cache) attention
 
     @nn.compact
-    def __call__(self, x, pos=None, context=None, need_colsum: bool = False, token_valid=None):
+    def __call__(self, x, pos=None, context=None, need_colsum: bool = False, token_valid=None, own_mask=None):
         b, n, _ = x.shape
         h, d = self.num_heads, self.dim // self.num_heads
         qkv = nn.Dense(3 * self.dim, dtype=self.dtype, param_dtype=F32, name="qkv")(x)
@@ -111,6 +121,8 @@ class Attention(nn.Module):
             own = jnp.zeros((b, h, n), F32) if token_valid is None else jnp.broadcast_to(
                 jnp.where(token_valid, 0.0, -jnp.inf).astype(F32)[:, None, :], (b, h, n))  # [B, H, N]
             view = context if isinstance(context, CacheView) else CacheView(*context)
+            if need_colsum and own_mask is not None:
+                raise ValueError("own_mask is for the training forward; it has no column sums")
             if need_colsum:  # column sums over [C + N] in cache order (STAC's scores): one dense call
                 k_ctx, v_ctx, bias_ctx = view.layer_arrays()
                 keys = jnp.concatenate([k_ctx.astype(k.dtype), k], axis=1)  # [B, C + N, H, D]
@@ -119,7 +131,7 @@ class Attention(nn.Module):
                 o, _, colsum = biased_attention(q, keys, vals, bias, q_mask=token_valid, return_colsum=True,
                                                 impl=self.impl)
             else:  # cost follows the cache's filled blocks, no concatenation (context_attention.py)
-                o = context_attention(q, (k, v, own), view, impl=self.impl)
+                o = context_attention(q, (k, v, own), view, impl=self.impl, own_mask=own_mask)
         o = nn.Dense(self.dim, dtype=self.dtype, param_dtype=F32, name="proj")(o.reshape(b, n, self.dim))
         return o, (k, v), colsum
 
@@ -137,10 +149,10 @@ class Block(nn.Module):
     impl: AttentionImpl = AttentionImpl.AUTO
 
     @nn.compact
-    def __call__(self, x, pos=None, context=None, need_colsum: bool = False, token_valid=None):
+    def __call__(self, x, pos=None, context=None, need_colsum: bool = False, token_valid=None, own_mask=None):
         y = layer_norm(self.norm_eps, "norm1")(x).astype(self.dtype)
         y, kv, colsum = Attention(self.dim, self.num_heads, self.qk_norm, self.rope_base, self.dtype, self.impl, name="attn")(
-            y, pos, context, need_colsum, token_valid)
+            y, pos, context, need_colsum, token_valid, own_mask)
         x = x + LayerScale(self.dim, name="ls1")(y)
         y = layer_norm(self.norm_eps, "norm2")(x).astype(self.dtype)
         y = Mlp(int(self.dim * self.mlp_ratio), self.dim, self.dtype, name="mlp")(y)

@@ -52,19 +52,22 @@ class CausalVGGT(nn.Module):
         self.depth_head = DPTHead(output_dim=2, activation="exp", **dpt)
 
     def __call__(self, images, is_first, agg_ctx: GlobalContext, cam_ctx: CameraContext,
-                 need_colsum: bool = False, return_layers: bool = False, frame_valid=None) -> ModelOut:
+                 need_colsum: bool = False, return_layers: bool = False, frame_valid=None,
+                 causal_block: int | None = None) -> ModelOut:
         """images [B, S, H, W, 3] in [0, 1]; is_first [B, S] bool (first frame of the stream);
         frame_valid [B, S] bool or None (all valid): invalid frames (padding of a partial chunk, a finished
         stream) are masked out as keys of every global and camera-trunk attention and their queries add nothing
         to the column sums, so valid frames' outputs equal those of a chunk without them; their own outputs are
-        don't-care (finite)."""
+        don't-care (finite). causal_block None or T (needs AttentionImpl.XLA_DENSE): the chunk is run as S/T
+        blocks of T frames, each attending to the context, itself and the earlier blocks only, which equals
+        streaming the blocks one after another (the whole-sequence training forward, train/forward.py)."""
         b, s, hh, ww, _ = images.shape
         if frame_valid is not None and tuple(frame_valid.shape) != (b, s):
             raise ValueError(f"frame_valid must have shape [B, S] = {(b, s)}, got {tuple(frame_valid.shape)}")
         keep = None if return_layers else tuple(self.cfg.dpt_layers) + (self.cfg.depth - 1,)
-        agg = self.aggregator(images, is_first, agg_ctx, need_colsum, frame_valid, keep)
+        agg = self.aggregator(images, is_first, agg_ctx, need_colsum, frame_valid, keep, causal_block)
         layers = [None if x is None else x.astype(F32) for x in agg.layers]  # heads run in float32, as upstream
-        cam = self.camera_head(layers[-1][:, :, 0], cam_ctx, frame_valid)
+        cam = self.camera_head(layers[-1][:, :, 0], cam_ctx, frame_valid, causal_block)
         pts, pts_conf = self.point_head(layers, hh, ww)
         dep, dep_conf = self.depth_head(layers, hh, ww)
         shp = (b, s, hh, ww)

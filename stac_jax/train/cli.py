@@ -11,7 +11,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-from stac_jax.train.data import DataConfig
+from stac_jax.train.data import SCALE_FROM, DataConfig
+from stac_jax.train.forward import METHODS
 from stac_jax.train.loop import DTYPES, TrainConfig, train
 from stac_jax.train.optim import OptimConfig
 from stac_jax.train.sizes import ModelSize
@@ -30,8 +31,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, default=3e-4)
     p.add_argument("--warmup", type=int, default=100, help="linear warmup steps before the cosine decay")
     p.add_argument("--dtype", default="float32", choices=sorted(DTYPES), help="aggregator compute dtype")
-    p.add_argument("--remat", action="store_true", help="recompute activations in the backward pass")
+    p.add_argument("--remat", action="store_true", help="recompute activations in the backward pass (scan only)")
+    p.add_argument("--forward", default="masked", choices=list(METHODS),
+                   help="causal forward: one block-causally masked pass over the sequence, or a scan of chunks")
     p.add_argument("--data-seed", type=int, default=0)
+    p.add_argument("--scale-from", default="first", choices=list(SCALE_FROM),
+                   help="normalisation unit: mean point distance of the first frame (causal) or of all frames (VGGT)")
     p.add_argument("--init-seed", type=int, default=0)
     p.add_argument("--checkpoint-every", type=int, default=50)
     p.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
@@ -45,9 +50,10 @@ def main(argv=None) -> int:
     try:
         cfg = TrainConfig(size=ModelSize(args.model_size),
                           data=DataConfig(batch=args.batch, frames=args.frames, height=args.height, width=args.width,
-                                          seed=args.data_seed),
+                                          seed=args.data_seed, scale_from=args.scale_from),
                           optim=OptimConfig(lr=args.lr, warmup_steps=args.warmup), steps=args.steps,
-                          chunk=args.chunk, dtype=args.dtype, remat=args.remat, init_seed=args.init_seed,
+                          chunk=args.chunk, dtype=args.dtype, remat=args.remat, forward=args.forward,
+                          init_seed=args.init_seed,
                           checkpoint_every=args.checkpoint_every)
         result = train(cfg, args.out, resume=args.resume, time_limit_s=args.time_limit)
     except (ValueError, FileExistsError, FloatingPointError) as e:

@@ -1,13 +1,18 @@
 """The training-time forward: a whole S-frame sequence, frame-causal, as the streaming model computes it.
 
-The model's global attention takes its past as a `GlobalContext` (cached keys after qk-norm and RoPE, values,
-a per-key bias). A sequence is run as the stream runs it: a `lax.scan` over its S/T chunks of T frames, each
-chunk attending to a full cache of every earlier chunk (empty slots biased −inf) and bidirectionally to
-itself, the chunk's keys and values written into the cache for the next. Gradients flow through the cached
-keys and values, so this is exactly block-causal attention (StreamVGGT / STream3R training with T = 1), and a
-trained model's `Session` output with `CacheConfig.full` and `chunk_size=T` equals this forward.
+Two ways to compute the same thing (`method`):
 
-No model change is needed: the cache layout is the `full` policy's (frame f in slots [f·P, (f+1)·P)).
+* "masked" (the default, ~Nx faster on a CPU, bench/train_step_time.py --compare): ONE model call over all S
+  frames with `causal_block=T`: every global-attention and camera-trunk attention gets a dense block-causal mask
+  (a token of frame f sees the tokens of the frames of its own and earlier chunks of T frames), the encoder, the
+  frame attention and the two DPT heads run once over all S frames as a batch.
+* "scan": the stream itself: a `lax.scan` over the S/T chunks, each chunk attending to a full cache of every
+  earlier chunk (empty slots biased −inf) and bidirectionally to itself, the chunk's keys and values written
+  into the cache for the next; gradients flow through the cached keys and values.
+
+Both are block-causal attention (StreamVGGT / STream3R training with T = 1), and a trained model's `Session`
+output with `CacheConfig.full` and `chunk_size=T` equals either (tests/test_train.py). No model change is
+needed: the cache layout is the `full` policy's (frame f in slots [f·P, (f+1)·P)), the parameters are the same.
 """
 from __future__ import annotations
 
@@ -53,17 +58,30 @@ def _write(ctx, k_new, v_new, start, axis: int, bias_axis: int):
 
 
 
-def causal_forward(model: CausalVGGT, params, images, chunk: int = 1, remat: bool = False) -> SequenceOut:
+METHODS = ("masked", "scan")
+
+
+def causal_forward(model: CausalVGGT, params, images, chunk: int = 1, remat: bool = False,
+                   method: str = "masked") -> SequenceOut:
     """images [B, S, H, W, 3] in [0, 1], S a multiple of `chunk` -> predictions for every frame.
 
-    Chunk i (frames [i·T, (i+1)·T)) attends to frames < i·T through the cache and to its own frames.
-    `remat` recomputes each chunk's activations in the backward pass (less memory, ~1.3x the time).
+    Chunk i (frames [i·T, (i+1)·T)) attends to frames < i·T and to its own frames (module docstring).
+    `remat` (scan only) recomputes each chunk's activations in the backward pass (less memory, ~1.3x the time).
     """
     cfg = model.cfg
     b, s, hh, ww, _ = images.shape
     if chunk < 1 or s % chunk:
         raise ValueError(f"the sequence length {s} must be a positive multiple of the chunk {chunk}")
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     p = cfg.tokens_per_frame(hh, ww)
+    if method == "masked":
+        if remat:
+            raise ValueError("remat applies to the scan forward only")
+        agg0, cam0 = _empty_contexts(cfg, b, 0, p, model.dtype)  # nothing before the sequence
+        is_first = jnp.broadcast_to(jnp.arange(s) == 0, (b, s))
+        out = model.apply({"params": params}, images, is_first, agg0, cam0, causal_block=chunk)
+        return SequenceOut(out.depth, out.depth_conf, out.world_points, out.world_points_conf, out.pose_enc)
     n = s // chunk
     agg0, cam0 = _empty_contexts(cfg, b, s, p, model.dtype)
     chunks = jnp.moveaxis(images.reshape(b, n, chunk, hh, ww, 3), 1, 0)  # [n, B, T, H, W, 3]

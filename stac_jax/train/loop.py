@@ -30,7 +30,7 @@ from stac_jax.model.stacking import stack_layers
 from stac_jax.config import ModelConfig, ModelKind, as_enum
 from stac_jax.model.vggt import CausalVGGT
 from stac_jax.train.data import Batch, DataConfig, make_batch
-from stac_jax.train.forward import causal_forward
+from stac_jax.train.forward import METHODS, causal_forward
 from stac_jax.train.losses import LossConfig, total_loss
 from stac_jax.train.optim import OptimConfig, make_optimizer, schedule
 from stac_jax.train.sizes import ModelSize, model_config
@@ -49,6 +49,7 @@ class TrainConfig:
     chunk: int = 1  # frames per causal chunk (1 = StreamVGGT / STream3R frame-causal training)
     dtype: str = "float32"  # compute dtype of the aggregator ("bfloat16" optional; params stay float32)
     remat: bool = False
+    forward: str = "masked"  # the causal forward's method (train/forward.py): "masked" one pass, or "scan"
     init_seed: int = 0
     checkpoint_every: int = 50
     keep: int = 2
@@ -59,6 +60,10 @@ class TrainConfig:
             raise ValueError(f"dtype must be one of {sorted(DTYPES)}, got {self.dtype!r}")
         if self.steps < 1 or self.checkpoint_every < 1 or self.keep < 1:
             raise ValueError("steps, checkpoint_every and keep must be >= 1")
+        if self.forward not in METHODS:
+            raise ValueError(f"forward must be one of {METHODS}, got {self.forward!r}")
+        if self.remat and self.forward != "scan":
+            raise ValueError("remat applies to the scan forward only (forward='scan')")
         if self.chunk < 1 or self.data.frames % self.chunk:
             raise ValueError(f"frames ({self.data.frames}) must be a positive multiple of chunk ({self.chunk})")
 
@@ -135,7 +140,7 @@ def make_train_step(cfg: TrainConfig, optimizer):
     model = CausalVGGT(cfg.model, DTYPES[cfg.dtype], attention=AttentionImpl.XLA_DENSE)  # differentiable
 
     def loss_fn(params, batch: Batch):
-        out = causal_forward(model, params, batch.images, cfg.chunk, cfg.remat)
+        out = causal_forward(model, params, batch.images, cfg.chunk, cfg.remat, cfg.forward)
         return total_loss(out, batch, cfg.loss)
 
     def step(params, opt_state, batch: Batch):
