@@ -35,6 +35,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--forward", default="masked", choices=list(METHODS),
                    help="causal forward: one block-causally masked pass over the sequence, or a scan of chunks")
     p.add_argument("--data-seed", type=int, default=0)
+    p.add_argument("--max-step-deg", type=float, default=60.0,
+                   help="largest camera step per frame of the synthetic paths (3-60 degrees, log-uniform from 3)")
     p.add_argument("--scale-from", default="first", choices=list(SCALE_FROM),
                    help="normalisation unit: mean point distance of the first frame (causal) or of all frames (VGGT)")
     p.add_argument("--init-seed", type=int, default=0)
@@ -50,7 +52,8 @@ def main(argv=None) -> int:
     try:
         cfg = TrainConfig(size=ModelSize(args.model_size),
                           data=DataConfig(batch=args.batch, frames=args.frames, height=args.height, width=args.width,
-                                          seed=args.data_seed, scale_from=args.scale_from),
+                                          seed=args.data_seed, scale_from=args.scale_from,
+                                          max_step_deg=args.max_step_deg),
                           optim=OptimConfig(lr=args.lr, warmup_steps=args.warmup), steps=args.steps,
                           chunk=args.chunk, dtype=args.dtype, remat=args.remat, forward=args.forward,
                           init_seed=args.init_seed,

@@ -45,6 +45,7 @@ class DataConfig:
     width: int = 112
     seed: int = 0  # base of the deterministic sequence order
     scale_from: str = "first"  # normalisation unit: mean point distance of the "first" frame or of "all" frames
+    max_step_deg: float = 60.0  # camera steps per frame are 3–max degrees (synthetic.training.random_loop)
 
     def __post_init__(self):
         if self.scale_from not in SCALE_FROM:
@@ -52,6 +53,8 @@ class DataConfig:
         for name in ("batch", "frames", "height", "width"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not 3.0 <= self.max_step_deg <= 60.0:
+            raise ValueError(f"max_step_deg must be in [3, 60], got {self.max_step_deg}")
         if self.height % 14 or self.width % 14:
             raise ValueError(f"height and width must be multiples of the patch size 14, got {self.height}x{self.width}")
 
@@ -94,7 +97,8 @@ def make_batch(cfg: DataConfig, step: int, split: Split = Split.TRAIN) -> Batch:
     """The batch of training step `step` (deterministic)."""
     parts = []
     for slot in range(cfg.batch):
-        seq = make_sequence(sequence_seed(cfg, step, slot, split), cfg.frames, cfg.height, cfg.width)
+        seq = make_sequence(sequence_seed(cfg, step, slot, split), cfg.frames, cfg.height, cfg.width,
+                            cfg.max_step_deg)
         depth, pts, extr, scale = normalise(seq, cfg.scale_from)
         pose = extri_intri_to_pose_encoding(extr, seq.intrinsic, (cfg.height, cfg.width))
         parts.append((seq.images, depth, pts, seq.valid, pose, np.float32(scale)))

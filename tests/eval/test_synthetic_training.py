@@ -102,3 +102,15 @@ def test_normalised_targets_are_causal():
                                            ("images", "depth", "world_points", "valid", "extrinsic", "intrinsic")})
         for whole, part in zip(normalise(seq)[:3], normalise(head)[:3]):
             np.testing.assert_array_equal(whole[:k], part)
+
+
+def test_max_step_narrows_the_camera_steps_and_keeps_the_scene():
+    for seed in range(6):
+        wide, narrow = make_sequence(seed, 4, 14, 14), make_sequence(seed, 4, 14, 14, max_step_deg=10.0)
+        np.testing.assert_array_equal(wide.images[0], narrow.images[0])  # same room, same first view
+        centres = -np.einsum("sji,sj->si", narrow.extrinsic[:, :, :3], narrow.extrinsic[:, :, 3])
+        polar = np.unwrap(np.arctan2(centres[:, 1], centres[:, 0]))
+        assert np.abs(np.diff(polar)).max() < np.deg2rad(10.0 * 1.6)  # ellipse: polar angle != path parameter
+    assert make_sequence(0, 3, 14, 14, max_step_deg=60.0).extrinsic.tolist() == make_sequence(0, 3, 14, 14).extrinsic.tolist()
+    with pytest.raises(ValueError, match="max_step_deg"):
+        make_sequence(0, 3, 14, 14, max_step_deg=90.0)

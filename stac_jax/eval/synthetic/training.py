@@ -64,17 +64,19 @@ def random_scene_config(rng: np.random.Generator, seed: int) -> SceneConfig:
                        num_wall_boxes=int(rng.integers(2, 7)), seed=seed, texture=texture)
 
 
-def random_loop(rng: np.random.Generator, config: SceneConfig, num_frames: int) -> np.ndarray:
+def random_loop(rng: np.random.Generator, config: SceneConfig, num_frames: int,
+                max_step_deg: float = 60.0) -> np.ndarray:
     """[S, 4, 4] OpenCV c2w on an ellipse inside the free space, looking across the room.
 
     The camera moves 3–60° round the ellipse per frame (log-uniform), so short sequences are video-like arcs and
     sequences of 8+ frames at the larger steps close the loop (revisit where they started); random radii,
-    height, direction, phase, bob and pan.
+    height, direction, phase, bob and pan. `max_step_deg` < 60 narrows the step range to 3–max (same random
+    draws, so 60 is the default sequence bit for bit).
     """
     lx, ly = config.room_half
     a, b = rng.uniform(0.45, 0.7) * lx, rng.uniform(0.45, 0.7) * ly
     height = rng.uniform(1.0, min(1.8, config.room_height - 0.5))
-    step = np.deg2rad(np.exp(rng.uniform(np.log(3.0), np.log(60.0)))) * rng.choice([-1.0, 1.0])
+    step = np.deg2rad(np.exp(rng.uniform(np.log(3.0), np.log(max_step_deg)))) * rng.choice([-1.0, 1.0])
     phase = rng.uniform(0, 2 * np.pi)
     bob, pan, look_z = rng.uniform(0.0, 0.25), rng.uniform(0.0, 0.7), rng.uniform(0.3, 1.2)
     theta = phase + step * np.arange(num_frames)
@@ -105,16 +107,18 @@ def photometric_jitter(rng: np.random.Generator, images: np.ndarray) -> np.ndarr
     return np.clip(out, 0.0, 1.0).astype(np.float32)
 
 
-def make_sequence(seed: int, frames: int, height: int, width: int) -> TrainSequence:
-    """Render the randomised sequence of `seed` (deterministic)."""
+def make_sequence(seed: int, frames: int, height: int, width: int, max_step_deg: float = 60.0) -> TrainSequence:
+    """Render the randomised sequence of `seed` (deterministic); `max_step_deg`: see `random_loop`."""
     split_of(seed)
+    if not 3.0 <= max_step_deg <= 60.0:
+        raise ValueError(f"max_step_deg must be in [3, 60], got {max_step_deg}")
     if frames < 1 or height < 1 or width < 1:
         raise ValueError(f"frames, height and width must be >= 1, got {frames}, {height}, {width}")
     rng = np.random.default_rng([seed, 0x5EC])
     config = random_scene_config(rng, seed)
     scene = Scene(config)
     for _ in range(_MAX_TRIES):
-        c2w = random_loop(rng, config, frames)
+        c2w = random_loop(rng, config, frames, max_step_deg)
         if scene.inside(c2w[:, :3, 3]).all():
             break
     else:
