@@ -35,9 +35,9 @@ MICRO = model_config(ModelSize.MICRO, img_size=H)
 
 
 @functools.lru_cache(maxsize=None)
-def _forward(chunk: int):
+def _forward(chunk: int, method: str = "masked"):
     model = CausalVGGT(MICRO, attention=AttentionImpl.XLA_DENSE)  # the training model (differentiable)
-    return jax.jit(lambda params, images: causal_forward(model, params, images, chunk))
+    return jax.jit(lambda params, images: causal_forward(model, params, images, chunk, method=method))
 
 
 def _sensitive_params(seed=0):
@@ -54,24 +54,44 @@ def _stream(params, frames, chunk):
             for k in ("depth", "depth_conf", "world_points", "world_points_conf", "pose_enc")}
 
 
-def test_training_forward_equals_streaming_and_is_causal():
+@pytest.mark.parametrize("method", ["masked", "scan"])
+def test_training_forward_equals_streaming_and_is_causal(method):
     frames = make_batch(DataConfig(batch=1, frames=4, height=H, width=W), 0, Split.HELD_OUT).images  # [1, 4, H, W, 3]
     params = _sensitive_params()
-    out = _forward(2)(params, jnp.asarray(frames))
+    fwd = _forward(2, method)
+    out = fwd(params, jnp.asarray(frames))
     streamed = _stream(params, frames[0], chunk=2)
     for name, ref in streamed.items():
         np.testing.assert_allclose(np.asarray(getattr(out, name))[0], ref, rtol=2e-4, atol=2e-4, err_msg=name)
-    # causality: changing the last chunk leaves the first chunk's outputs unchanged, and changes its own
+    # causality: changing the last chunk leaves the first chunk's outputs unchanged (bit for bit in the scan;
+    # the masked pass adds exact zeros of the masked keys), and changes its own
     changed = frames.copy()
     changed[:, 2:] = changed[:, 2:][..., ::-1]
-    out2 = _forward(2)(params, jnp.asarray(changed))
-    np.testing.assert_array_equal(np.asarray(out2.world_points)[:, :2], np.asarray(out.world_points)[:, :2])
+    out2 = fwd(params, jnp.asarray(changed))
+    np.testing.assert_allclose(np.asarray(out2.world_points)[:, :2], np.asarray(out.world_points)[:, :2],
+                               rtol=0, atol=1e-6 if method == "masked" else 0)
+    np.testing.assert_allclose(np.asarray(out2.pose_enc)[:, :2], np.asarray(out.pose_enc)[:, :2],
+                               rtol=0, atol=1e-6 if method == "masked" else 0)
     assert np.abs(np.asarray(out2.world_points)[:, 2:] - np.asarray(out.world_points)[:, 2:]).max() > 1e-2
     # and frame 1 sees frame 0 (same chunk), so the test above would catch a missing cache
     changed0 = frames.copy()
     changed0[:, 0] = changed0[:, 0][..., ::-1]
-    out3 = _forward(2)(params, jnp.asarray(changed0))
+    out3 = fwd(params, jnp.asarray(changed0))
     assert np.abs(np.asarray(out3.world_points)[:, 2:] - np.asarray(out.world_points)[:, 2:]).max() > 1e-3
+
+
+def test_masked_forward_refuses_what_it_cannot_do():
+    model = CausalVGGT(MICRO, attention=AttentionImpl.XLA)  # the streaming attention has no own-key mask
+    images = jnp.zeros((1, 4, H, W, 3))
+    with pytest.raises(ValueError, match="XLA_DENSE"):
+        causal_forward(model, init_params(MICRO, 0), images, 2)
+    dense = CausalVGGT(MICRO, attention=AttentionImpl.XLA_DENSE)
+    with pytest.raises(ValueError, match="multiple"):
+        causal_forward(dense, init_params(MICRO, 0), images, 3)
+    with pytest.raises(ValueError, match="method"):
+        causal_forward(dense, init_params(MICRO, 0), images, 2, method="loop")
+    with pytest.raises(ValueError, match="remat"):
+        TrainConfig(remat=True)
 
 
 def _reference_regression(pred, gt, mask, conf, gamma=1.0, alpha=0.2, scales=4):
@@ -116,6 +136,32 @@ def test_regression_loss_matches_plain_reference():
     d = np.abs(pred[..., :3].reshape(2, -1, 9) - gt[..., :3].reshape(2, -1, 9))
     np.testing.assert_allclose(float(cam["camera"]), d[..., :3].mean() + d[..., 3:7].mean() + 0.5 * d[..., 7:].mean(),
                                rtol=1e-5)
+
+
+def test_exact_zero_residual_has_a_finite_gradient():
+    # the shipped run's skipped updates: a prediction equal to the ground truth at one pixel (depth: bit for bit)
+    rng = np.random.default_rng(1)
+    gt = jnp.asarray(rng.uniform(0.5, 2.0, (2, 6, 5, 1)), jnp.float32)
+    # frame 0 exact everywhere but at one pixel, frame 1 off everywhere but at one pixel
+    pred = gt.at[0, 2, 3, 0].add(0.3).at[1].add(0.1).at[1, 4, 1, 0].set(gt[1, 4, 1, 0])
+    mask = jnp.ones((2, 6, 5), bool)
+    conf = jnp.full((2, 6, 5), 1.5, jnp.float32)
+
+    def objective(p):
+        parts = losses.regression_loss(p, gt, mask, conf, losses.LossConfig())
+        return parts["conf"] + parts["reg"] + parts["grad"]
+
+    value, grad = jax.value_and_grad(objective)(pred)
+    assert np.isfinite(float(value)) and np.isfinite(np.asarray(grad)).all()
+    want = _reference_regression(np.asarray(pred, np.float64), np.asarray(gt, np.float64), np.asarray(mask),
+                                 np.asarray(conf, np.float64))
+    np.testing.assert_allclose(float(value), want["conf"] + want["reg"] + want["grad"], rtol=1e-5)
+    # and away from the zero the gradient is the plain norm's
+    plain = jax.grad(lambda p: jnp.sum(jnp.linalg.norm(p - gt, axis=-1) * 0.7))(pred)
+    safe = jax.grad(lambda p: jnp.sum(losses.safe_norm(p - gt) * 0.7))(pred)
+    keep = np.asarray(jnp.abs(pred - gt)[..., 0] > 0)
+    np.testing.assert_allclose(np.asarray(safe)[keep], np.asarray(plain)[keep], rtol=1e-6)
+    assert np.asarray(safe)[..., 0][~keep].tolist() == [0.0] * int((~keep).sum())
 
 
 def test_train_step_lowers_loss_on_fixed_batch():
