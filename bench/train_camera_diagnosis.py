@@ -42,11 +42,14 @@ def main():
     ap.add_argument("--sequences", type=int, default=24)
     ap.add_argument("--frames", type=int, default=8)
     ap.add_argument("--size", type=int, default=112)
+    ap.add_argument("--max-step-deg", type=float, default=60.0,
+                    help="largest camera step per frame of the held-out sequences (as stac_jax.train's flag)")
     ap.add_argument("--out", default="bench/out/train_camera_diagnosis.json")
     args = ap.parse_args()
     m = stac_jax.load(args.checkpoint)
     model = CausalVGGT(m.config, attention=AttentionImpl.XLA_DENSE)
-    data = DataConfig(batch=1, frames=args.frames, height=args.size, width=args.size)
+    data = DataConfig(batch=1, frames=args.frames, height=args.size, width=args.size,
+                      max_step_deg=args.max_step_deg)
     fwd = jax.jit(lambda p, x: causal_forward(model, p, x, 1).pose_enc)
     pred, gt = [], []
     for i in range(args.sequences):
