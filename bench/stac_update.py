@@ -1,7 +1,8 @@
 """Time `StacPolicy.update` alone (jitted, cache donated) at the released size, with synthetic model outputs.
 
     python bench/stac_update.py [--steps 20] [--chunk 4] [--dtype float32] [--budget-gb 0.5] [--scene room]
-                                [--collapse] [--capacity-x 4] [--forward] [--layers 24] [--size 392x518]
+                                [--collapse] [--capacity-x 4] [--forward [--forward-reps 3]] [--baseline DIR]
+                                [--layers 24] [--size 392x518]
 
 Synthetic outputs (no model): random keys/values, uniform column sums, and world points of a pinhole camera
 (60° horizontal field of view) orbiting inside a 3×3×3 box room (radius 0.5, looking outward, one lap every
@@ -12,8 +13,12 @@ holds that many, cycling over a fixed set so nothing is evicted once warm).
 `--collapse` runs the room, collapse and spread scenes side by side in this one process (`--scenes` picks a subset;
 `--interleave` runs step i of every scene before step i+1, so a shared machine's load hits every scene alike).
 `--capacity-x K` also runs the room scene with K× the budget (capacity independence).
-`--forward` also times one forward pass of a chunk of a random model of the same size (`--layers` aggregator
-layers; random parameters from `jax.eval_shape` + a fast random init), after the update runs.
+`--forward` also times the forward pass of a chunk of a random model of the same size (`--layers` aggregator
+layers; random parameters from `jax.eval_shape` + a fast random init; jitted, compile excluded, median of
+`--forward-reps` runs), after the update runs, and prints update / forward (wall and process CPU time).
+`--baseline DIR` loads another checkout's `stac_jax/cache` (e.g. `git archive <commit> stac_jax | tar -x -C DIR`)
+and runs its update beside this one's, interleaved step by step in this process (old / new ratios on a shared
+machine). Every step also records process CPU time (`update_cpu_s`).
 
 Prints per-step update time, compile time, peak RSS, active voxels, evicted voxels and dropped tokens; writes
 bench/out/stac_update.json.
@@ -106,15 +111,50 @@ def synth_out(cfg: ModelConfig, cache, frame0, t, height, width, scene, lap, vox
     return SynthOut(k, v, colsum, jnp.asarray(pts), conf, cam, cam)
 
 
+BASELINE: dict = {}
+
+
+def load_baseline(checkout: str):
+    """Loads another checkout's `stac_jax/cache` (e.g. `git archive <commit> stac_jax | tar -x -C DIR`) as the
+    package `stac_base_cache`, beside this one, so that old and new `StacPolicy.update` run interleaved in ONE
+    process. Config, step and model come from this checkout; the option enums are this checkout's (patched into
+    the old modules, so `StacOptions` fields compare equal)."""
+    import types
+
+    from stac_jax.cache import temporal as this_temporal
+    from stac_jax.cache import voxel as this_voxel
+
+    pkg = types.ModuleType("stac_base_cache")
+    pkg.__path__ = []
+    sys.modules["stac_base_cache"] = pkg
+    for name in ("frames", "temporal", "voxel", "retrieval", "stac"):
+        path = os.path.join(checkout, "stac_jax", "cache", name + ".py")
+        src = open(path).read().replace("from stac_jax.cache import", "from stac_base_cache import")
+        src = src.replace("stac_jax.cache.", "stac_base_cache.")
+        mod = types.ModuleType(f"stac_base_cache.{name}")
+        mod.__file__ = path
+        sys.modules[mod.__name__] = mod
+        setattr(pkg, name, mod)
+        exec(compile(src, path, "exec"), mod.__dict__)
+        if name == "temporal":
+            mod.SelectionMode = this_temporal.SelectionMode
+        if name == "voxel":
+            mod.MergeWeighting, mod.FullPolicy = this_voxel.MergeWeighting, this_voxel.FullPolicy
+    BASELINE["StacPolicy"] = sys.modules["stac_base_cache.stac"].StacPolicy
+    BASELINE["checkout"] = os.path.abspath(checkout)
+
+
 def peak_rss_gb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
 
 
-def scene_steps(cfg, args, scene: str, budget_bytes: int):
-    """Generator: yields after each timed update step of `scene`; its last value is the scene's result dict."""
+def scene_steps(cfg, args, scene: str, budget_bytes: int, impl: str = "this"):
+    """Generator: yields after each timed update step of `scene`; its last value is the scene's result dict.
+    impl "this": this checkout's StacPolicy; "base": the one `--baseline` loaded."""
     dtype = jnp.dtype(args.dtype)
     opts = stac_jax.CacheConfig.stac(store_budget_bytes=int(budget_bytes), max_voxels=args.max_voxels or 1 << 20)
-    policy = StacPolicy(cfg, opts, CameraCacheMode.PER_ITERATION, dtype)
+    policy_cls = StacPolicy if impl == "this" else BASELINE["StacPolicy"]
+    policy = policy_cls(cfg, opts, CameraCacheMode.PER_ITERATION, dtype)
     shape = StreamShape(1, args.chunk, args.height, args.width)
     cache = jax.tree.map(lambda x: jnp.array(x, copy=True), policy.init(shape))
     V = policy.voxel_slots()
@@ -138,32 +178,33 @@ def scene_steps(cfg, args, scene: str, budget_bytes: int):
             t0 = time.perf_counter()
             step = step.lower(cache, out, fi).compile()
             compile_s = time.perf_counter() - t0
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         cache, stats = step(cache, out, fi)
         stats = jax.tree.map(lambda x: int(np.asarray(x)[0]), stats)
-        dt = time.perf_counter() - t0
+        dt, cpu = time.perf_counter() - t0, time.process_time() - c0
         mem = policy.memory_stats(cache, stats)
-        rows.append(dict(step=i, frames=[frame0, frame0 + args.chunk - 1], update_s=dt, **stats,
+        rows.append(dict(step=i, frames=[frame0, frame0 + args.chunk - 1], update_s=dt, update_cpu_s=cpu, **stats,
                          kv_bytes_total=int(np.asarray(mem["kv_bytes_total"])), rss_gb=peak_rss_gb()))
-        print(f"  {scene:8s} step {i:3d} update {dt:8.3f} s  voxels {stats['active_voxels']:6d}  evicted "
+        print(f"  {scene:8s} {impl:4s} step {i:3d} update {dt:8.3f} s (cpu {cpu:7.2f} s)  voxels {stats['active_voxels']:6d}  evicted "
               f"{stats['evicted_voxels']:7d}  dropped {stats['dropped_tokens']:7d}  rss {peak_rss_gb():5.2f} GB",
               flush=True)
         if i < args.steps - 1:
             yield None
-    times = [r["update_s"] for r in rows[2:]] or [r["update_s"] for r in rows]
-    res = dict(scene=scene, budget_bytes=int(budget_bytes), voxel_slots=V, compile_s=compile_s,
-               median_update_s=float(np.median(times)), steps=rows, device_bytes=stac_mod.cache_device_bytes(cache),
+    timed = rows[2:] or rows
+    res = dict(scene=scene, impl=impl, budget_bytes=int(budget_bytes), voxel_slots=V, compile_s=compile_s,
+               median_update_s=float(np.median([r["update_s"] for r in timed])),
+               median_update_cpu_s=float(np.median([r["update_cpu_s"] for r in timed])), steps=rows, device_bytes=stac_mod.cache_device_bytes(cache),
                store_bytes=int(sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(cache.extra.store))))
     del cache
     yield res
 
 
-def run_scenes(cfg, args, jobs: list[tuple[str, float]]) -> list[dict]:
-    """Runs (scene, budget) jobs one after the other, or, with --interleave, step i of every job before step i+1
-    (every scene's cache held at once; a shared machine's load then hits all scenes alike)."""
+def run_scenes(cfg, args, jobs: list[tuple]) -> list[dict]:
+    """Runs (scene, budget, impl) jobs one after the other, or, with --interleave, step i of every job before
+    step i+1 (every scene's cache held at once; a shared machine's load then hits all scenes alike)."""
     if not args.interleave:
-        return [list(scene_steps(cfg, args, scene, budget))[-1] for scene, budget in jobs]
-    gens = [scene_steps(cfg, args, scene, budget) for scene, budget in jobs]
+        return [list(scene_steps(cfg, args, *job))[-1] for job in jobs]
+    gens = [scene_steps(cfg, args, *job) for job in jobs]
     last = [None] * len(gens)
     for _ in range(args.steps):
         for j, g in enumerate(gens):
@@ -194,9 +235,16 @@ def time_forward(cfg: ModelConfig, args) -> dict:
     t0 = time.perf_counter()
     fwd = fwd.lower(params, images).compile()
     compile_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    jax.block_until_ready(fwd(params, images))
-    return dict(forward_s=time.perf_counter() - t0, forward_compile_s=compile_s, rss_gb=peak_rss_gb())
+    walls, cpus = [], []
+    for i in range(args.forward_reps):
+        t0, c0 = time.perf_counter(), time.process_time()
+        jax.block_until_ready(fwd(params, images))
+        walls.append(time.perf_counter() - t0)
+        cpus.append(time.process_time() - c0)
+        print(f"  forward {i}: {walls[-1]:.2f} s (cpu {cpus[-1]:.2f} s)", flush=True)
+    n_params = int(sum(x.size for x in jax.tree.leaves(params)))
+    return dict(forward_s=float(np.median(walls)), forward_cpu_s=float(np.median(cpus)), forward_runs_s=walls,
+                forward_runs_cpu_s=cpus, forward_compile_s=compile_s, params=n_params, rss_gb=peak_rss_gb())
 
 
 def main():
@@ -212,7 +260,11 @@ def main():
     ap.add_argument("--scenes", default="", help="with --collapse: the scenes to run, comma-separated "
                     "(default room,collapse,spread; collapse and spread are needed for the ratio)")
     ap.add_argument("--capacity-x", type=float, default=0.0, help="also run the room with this many times the budget")
-    ap.add_argument("--forward", action="store_true", help="also time one forward pass of a random model")
+    ap.add_argument("--forward", action="store_true", help="also time the forward pass of a chunk of a random model "
+                    "of the same size (after the updates; median of --forward-reps runs, compile excluded)")
+    ap.add_argument("--forward-reps", type=int, default=3)
+    ap.add_argument("--baseline", default="", help="another checkout (a directory holding stac_jax/cache): run its "
+                    "StacPolicy.update beside this one's, interleaved step by step in this process")
     ap.add_argument("--layers", type=int, default=24, help="aggregator depth L (released: 24)")
     ap.add_argument("--max-voxels", type=int, default=0, help="cap V (0: the budget decides)")
     ap.add_argument("--heads", type=int, default=16, help="heads H (released: 16; head dim stays 64)")
@@ -235,6 +287,12 @@ def main():
     if args.capacity_x and "room" not in scenes:
         scenes.append("room")  # the 1x budget baseline of the capacity ratio
     jobs = [(scene, budget) for scene in scenes] + ([("room", budget * args.capacity_x)] if args.capacity_x else [])
+    if args.baseline:
+        load_baseline(args.baseline)
+        args.interleave = True
+        jobs = [j + (impl,) for j in jobs for impl in ("base", "this")]
+    else:
+        jobs = [j + ("this",) for j in jobs]
     runs = run_scenes(cfg, args, jobs)
     result = dict(config=dict(L=cfg.depth, H=cfg.num_heads, D=cfg.head_dim, height=args.height, width=args.width,
                               chunk=args.chunk, dtype=args.dtype, steps=args.steps),
@@ -242,25 +300,42 @@ def main():
                                           shared=True))
     if args.forward:
         result["forward"] = time_forward(cfg, args)
-    print("\nscene     budget GB  V      compile s  median update s (steps 2+)  store GB  peak RSS GB")
+    print("\nscene     impl budget GB  V      compile s  median update s (steps 2+)  cpu s  store GB  peak RSS GB")
     for r in runs:
-        print(f"{r['scene']:9s} {r['budget_bytes'] / 1e9:8.2f} {r['voxel_slots']:6d} {r['compile_s']:9.1f} "
-              f"{r['median_update_s']:14.3f} {r['store_bytes'] / 1e9:20.2f} {r['steps'][-1]['rss_gb']:9.2f}")
-    by = {(r["scene"], r["budget_bytes"]): r["median_update_s"] for r in runs}
+        print(f"{r['scene']:9s} {r['impl']:4s} {r['budget_bytes'] / 1e9:8.2f} {r['voxel_slots']:6d} "
+              f"{r['compile_s']:9.1f} {r['median_update_s']:14.3f} {r['median_update_cpu_s']:18.2f} "
+              f"{r['store_bytes'] / 1e9:8.2f} {r['steps'][-1]['rss_gb']:9.2f}")
+    by = {(r["scene"], r["budget_bytes"], r["impl"]): r["median_update_s"] for r in runs}
+    by_cpu = {(r["scene"], r["budget_bytes"], r["impl"]): r["median_update_cpu_s"] for r in runs}
+
+    def ratio(name, num, den, impl="this"):
+        result[name] = by[num + (impl,)] / by[den + (impl,)]
+        result[name + "_cpu"] = by_cpu[num + (impl,)] / by_cpu[den + (impl,)]
+        print(f"{name} ({impl}) = {result[name]:.3f} wall, {result[name + '_cpu']:.3f} cpu")
+
     if args.collapse:
-        result["collapse_over_spread"] = by[("collapse", budget)] / by[("spread", budget)]
-        print(f"collapse / spread = {result['collapse_over_spread']:.2f}")
-        if ("room", budget) in by:
-            result["collapse_over_room"] = by[("collapse", budget)] / by[("room", budget)]
-            print(f"collapse / room = {result['collapse_over_room']:.2f}")
+        ratio("collapse_over_spread", ("collapse", budget), ("spread", budget))
+        if ("room", budget, "this") in by:
+            ratio("collapse_over_room", ("collapse", budget), ("room", budget))
     if args.capacity_x:
-        result["capacity_ratio"] = by[("room", budget * args.capacity_x)] / by[("room", budget)]
-        print(f"{args.capacity_x:g}x budget / 1x budget median update = {result['capacity_ratio']:.2f}")
+        ratio("capacity_ratio", ("room", budget * args.capacity_x), ("room", budget))
+        print(f"  ({args.capacity_x:g}x budget / 1x budget median update)")
+    if args.baseline:
+        result["baseline"] = BASELINE["checkout"]
+        for job in {j[:2] for j in jobs}:
+            num, den = job + ("this",), job + ("base",)
+            key = f"this_over_base_{job[0]}_{job[1] / 1e9:g}GB"
+            result[key] = by[num] / by[den]
+            result[key + "_cpu"] = by_cpu[num] / by_cpu[den]
+            print(f"{key} = {result[key]:.3f} wall, {result[key + '_cpu']:.3f} cpu (interleaved in this process)")
     if args.forward:
         f = result["forward"]
-        result["update_over_forward"] = by[(scenes[0], budget)] / f["forward_s"]
-        print(f"forward of one chunk {f['forward_s']:.1f} s (compile {f['forward_compile_s']:.1f} s); "
-              f"update / forward = {result['update_over_forward']:.3f}")
+        first = (scenes[0], budget, "this")
+        result["update_over_forward"] = by[first] / f["forward_s"]
+        result["update_over_forward_cpu"] = by_cpu[first] / f["forward_cpu_s"]
+        print(f"forward of one chunk {f['forward_s']:.2f} s (cpu {f['forward_cpu_s']:.2f} s, compile "
+              f"{f['forward_compile_s']:.1f} s, {f['params'] / 1e6:.0f} M params); update / forward = "
+              f"{result['update_over_forward']:.3f} wall, {result['update_over_forward_cpu']:.3f} cpu")
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
     tmp = args.out + ".tmp"
     with open(tmp, "w") as fh:

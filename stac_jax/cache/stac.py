@@ -20,7 +20,8 @@ One update, for B streams and all layers at once, after the chunk's forward pass
               voxels first observed more than `revisit_frames` frames before the chunk's first frame
               (`first_seen`, the frame each voxel slot's current voxel was first observed in).
 
-Steps 1, 3, 4 run per stream under `vmap` (no loops); 2, 5, 6 take the batch natively (voxel.py, retrieval.py).
+Every step takes the batch natively: B is an index axis of the gathers and scatters (steps 1, 3, 4 in
+`_temporal`, no vmap; 2, 5, 6 in voxel.py, retrieval.py, their loops over the row axis R = B·L·H).
 """
 from __future__ import annotations
 
@@ -53,22 +54,22 @@ class StacState(NamedTuple):
 
 
 class _Temporal(NamedTuple):
-    """Result of the per-stream temporal update (one stream: no B axis)."""
+    """Result of the temporal update of B streams (kc/vc [L, B, ...]; every other field B first)."""
 
-    kc: jnp.ndarray  # [L, C, H, D] with the chunk and the new anchors written
+    kc: jnp.ndarray  # [L, B, C, H, D] with the chunk and the new anchors written
     vc: jnp.ndarray
-    scores: jnp.ndarray  # [L, H, Ct]
-    valid: jnp.ndarray  # [L, H, Ct] temporal slots in use
+    scores: jnp.ndarray  # [B, L, H, Ct]
+    valid: jnp.ndarray  # [B, L, H, Ct] temporal slots in use
     win_slot: jnp.ndarray
     win_code: jnp.ndarray
     anc_slot: jnp.ndarray
     anc_code: jnp.ndarray
     rng: jnp.ndarray
-    ev_k: jnp.ndarray  # [L, H, Nev, D] evicted tokens (Nev = K + N), valid ones first in arrival order
+    ev_k: jnp.ndarray  # [B, L, H, Nev, D] evicted tokens (Nev = K + N), valid ones first in arrival order
     ev_v: jnp.ndarray
-    ev_score: jnp.ndarray  # [L, H, Nev]
-    ev_slot: jnp.ndarray  # [L, H, Nev] voxel slot (-1: none or not evicted)
-    ev_code: jnp.ndarray  # [L, H, Nev]
+    ev_score: jnp.ndarray  # [B, L, H, Nev]
+    ev_slot: jnp.ndarray  # [B, L, H, Nev] voxel slot (-1: none or not evicted)
+    ev_code: jnp.ndarray  # [B, L, H, Nev]
 
 
 def patch_points(points, conf, patch: int):
@@ -214,11 +215,105 @@ class StacPolicy:
         return store, tok_slot, jnp.where(tok_slot >= 0, tok_code, -1), ijk, has
 
     def _temporal(self, cache, out, frame_idx, frame_valid, stream_ok, tok_slot, tok_code) -> _Temporal:
-        """Scores, window ring, anchors and eviction of B streams (kc/vc [L, B, C, H, D], the rest B first)."""
-        return jax.vmap(self._temporal_one, in_axes=(1, 1, 1, 0, 1, 1, 1, 0, 0, 0, 0, 0),
-                        out_axes=_Temporal(1, 1, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0))(
-            cache.agg.k, cache.agg.v, cache.agg.bias, cache.extra, out.agg_k, out.agg_v, out.agg_colsum,
-            frame_idx, frame_valid, stream_ok, tok_slot, tok_code)
+        """Scores, window ring, anchors and eviction of B streams at once (no vmap: the batch is an index axis
+        of every gather and scatter). kc/vc [L, B, C, H, D] are read where tokens leave or stay and written
+        where the chunk and the new anchors go; candidates and evicted tokens are gathered straight from them
+        (no per-head transposed copy of the candidates). Invalid frames write nothing and displace nothing."""
+        o = self.o
+        kc, vc, bias, ext = cache.agg.k, cache.agg.v, cache.agg.bias, cache.extra
+        lyr, b, c, hd = kc.shape[0], kc.shape[1], kc.shape[2], kc.shape[3]
+        t = frame_idx.shape[1]
+        n = tok_slot.shape[1]
+        p = n // t  # tokens per frame
+        s = o.window_frames
+        ct = ext.scores.shape[-1]
+        k_anc = ext.anc_slot.shape[-1]
+        a0 = p + s * p
+        ok = stream_ok
+        ok4 = ok[:, None, None, None]
+        valid = jnp.isfinite(jnp.swapaxes(bias[..., :ct], 0, 1))  # [B, L, H, Ct] temporal slots in use
+        colsum = jnp.swapaxes(out.agg_colsum, 0, 1)  # [B, L, H, C + N]
+
+        # 1. scores (a chunk without a valid frame changes nothing)
+        decayed = temporal.decay_scores(ext.scores.reshape(b * lyr, hd, ct),
+                                        colsum[..., :ct].reshape(b * lyr, hd, ct), o.gamma).reshape(valid.shape)
+        scores = jnp.where(ok4, jnp.where(valid, decayed, 0.0), ext.scores)
+        s_new = colsum[..., -n:]  # [B, L, H, N]
+
+        # 2. window: destination of each valid chunk token, and the token it displaces
+        f = jnp.repeat(frame_idx, p, axis=1)  # [B, N] frame of each token
+        fv = jnp.repeat(frame_valid, p, axis=1)  # [B, N]
+        tok = jnp.tile(jnp.arange(p, dtype=jnp.int32), t)[None, :]  # [1, N]
+        win_pos = ((f - 1) % s) * p + tok  # [B, N] position inside the window region
+        is_ref = f == 0
+        dest = jnp.where(fv, jnp.where(is_ref, tok, p + win_pos), c)  # [B, N] cache slot (c: dropped)
+        leave = p + win_pos  # displaced window slot (unused for the reference frame)
+        at_b = lambda x, i: jnp.take_along_axis(x, jnp.broadcast_to(i[:, None, None, :], x.shape[:3] + i.shape[-1:]),
+                                                axis=3)  # noqa: E731  [B, L, H, X] at per-stream slots i [B, M]
+        leave_ok = at_b(valid, leave) & (~is_ref & fv)[:, None, None, :]  # [B, L, H, N]
+        bc = lambda x: jnp.broadcast_to(x[:, None, None, :], leave_ok.shape)  # noqa: E731
+        leave_slot = bc(jnp.take_along_axis(ext.win_slot, win_pos, axis=1))
+        leave_code = bc(jnp.take_along_axis(ext.win_code, win_pos, axis=1))
+
+        # 3. anchors among (old anchors ∪ leaving tokens), per (layer, head): candidates [B, L, H, K + N]
+        cand_at = jnp.concatenate([jnp.broadcast_to(jnp.arange(a0, ct, dtype=jnp.int32), (b, k_anc)), leave],
+                                  axis=1)  # [B, K + N] cache slot of each candidate
+        cand_s = jnp.concatenate([scores[..., a0:ct], at_b(scores, leave)], axis=-1)
+        cand_ok = jnp.concatenate([valid[..., a0:ct], leave_ok], axis=-1)
+        cand_slot = jnp.concatenate([ext.anc_slot, leave_slot], axis=-1)
+        cand_code = jnp.concatenate([ext.anc_code, leave_code], axis=-1)
+        split = jax.vmap(jax.random.split)(ext.rng)  # [B, 2, 2] (the key split only, per stream)
+        rng, sub = split[:, 0], split[:, 1]
+        m_all = cand_s.shape[-1]
+        if k_anc > 0:
+            keep, keep_ok, ev, ev_ok = temporal.select_anchors_batched(cand_s, cand_ok, k_anc, mode=o.selection,
+                                                                       rngs=sub)
+            same = jnp.broadcast_to(jnp.arange(k_anc, dtype=jnp.int32), keep.shape)  # no valid frame: keep as is
+            keep = jnp.where(ok4, keep, same)
+            keep_ok = jnp.where(ok4, keep_ok, valid[..., a0:ct])
+        else:
+            ev = jnp.broadcast_to(jnp.arange(m_all, dtype=jnp.int32), cand_s.shape)
+            ev_ok = cand_ok
+        ev_ok = ev_ok & ok4
+        take = lambda x, i: jnp.take_along_axis(x, i, axis=3)  # noqa: E731
+        ev_slot = jnp.where(ev_ok, take(cand_slot, ev), -1)
+        ev_code = jnp.where(ev_ok, take(cand_code, ev), -1)
+        ev_score = jnp.where(ev_ok, take(cand_s, ev), -jnp.inf)
+        cand_bc = jnp.broadcast_to(cand_at[:, None, None, :], cand_s.shape)
+        li = jnp.arange(lyr)[:, None, None, None]
+        bi = jnp.arange(b)[:, None, None, None]
+        hi = jnp.arange(hd)[None, :, None]
+
+        def ev_rows(x):  # x [L, B, C, H, D] at the evicted candidates -> [B, L, H, Nev, D]
+            at = take(cand_bc, ev)  # [B, L, H, Nev] cache slots
+            return x[li.reshape(1, lyr, 1, 1), bi, at, hi.reshape(1, 1, hd, 1)]
+
+        ev_k, ev_v = ev_rows(kc), ev_rows(vc)
+        if k_anc > 0:
+            anc_at = jnp.transpose(take(cand_bc, keep), (1, 0, 3, 2))  # [L, B, K, H] cache slots of the anchors
+            new_anc = lambda x: x[li, bi.reshape(1, b, 1, 1), anc_at, hi.reshape(1, 1, 1, hd)]  # noqa: E731
+            anc_k, anc_v = new_anc(kc), new_anc(vc)  # [L, B, K, H, D]
+
+        # write: the chunk into the reference/window slots, the new anchors
+        b2 = jnp.arange(b)[:, None]
+        kc = kc.at[:, b2, dest].set(out.agg_k.astype(kc.dtype), mode="drop")
+        vc = vc.at[:, b2, dest].set(out.agg_v.astype(vc.dtype), mode="drop")
+        scores = scores.at[b2, :, :, dest].set(jnp.transpose(s_new, (0, 3, 1, 2)), mode="drop")
+        valid = valid.at[b2, :, :, dest].set(True, mode="drop")
+        win_dst = jnp.where(is_ref | ~fv, s * p, win_pos)
+        win_slot = ext.win_slot.at[b2, win_dst].set(tok_slot, mode="drop")
+        win_code = ext.win_code.at[b2, win_dst].set(tok_code, mode="drop")
+        anc_slot, anc_code = ext.anc_slot, ext.anc_code
+        if k_anc > 0:
+            kc = kc.at[:, :, a0:ct].set(anc_k)
+            vc = vc.at[:, :, a0:ct].set(anc_v)
+            scores = scores.at[..., a0:ct].set(jnp.where(keep_ok, take(cand_s, keep), 0.0))
+            valid = valid.at[..., a0:ct].set(keep_ok)
+            anc_slot = jnp.where(keep_ok, take(cand_slot, keep), -1)
+            anc_code = jnp.where(keep_ok, take(cand_code, keep), -1)
+        rng = jnp.where(ok[:, None], rng, ext.rng)
+        return _Temporal(kc, vc, scores, valid, win_slot, win_code, anc_slot, anc_code, rng,
+                         ev_k, ev_v, ev_score, ev_slot, ev_code)
 
     def _spatial(self, store, tmp: _Temporal, ijk, has, stream_ok, now, r):
         """Merge the evicted tokens into their voxels, then retrieve around the chunk's points (batched)."""
@@ -250,84 +345,6 @@ class StacPolicy:
                                                                      count_bias=o.count_bias, with_source=True)
         rbias = jnp.where(rok, rbias, NEG_INF)
         return store, (rk, rv, rbias, source), n_ret, overflow
-
-    def _temporal_one(self, kc, vc, bias, ext: StacState, k_new, v_new, colsum, frame_idx, frame_valid, ok,
-                      tok_slot, tok_code) -> _Temporal:
-        """One stream: scores, window ring, anchors, eviction. kc/vc [L, C, H, D], bias [L, H, C],
-        k_new/v_new [L, N, H, D], colsum [L, H, C + N], frame_idx/frame_valid [T], ok [] (a valid frame),
-        tok_slot/tok_code [N]. Invalid frames write nothing and displace nothing."""
-        o = self.o
-        p = tok_slot.shape[0] // frame_idx.shape[0]  # tokens per frame
-        s = o.window_frames
-        ct = ext.scores.shape[-1]
-        c = kc.shape[1]
-        k_anc = ext.anc_slot.shape[-1]
-        t = frame_idx.shape[0]
-        n = t * p
-        valid = jnp.isfinite(bias[..., :ct])  # [L, H, Ct] temporal slots in use
-
-        # 1. scores (a chunk without a valid frame changes nothing)
-        scores = jnp.where(ok, jnp.where(valid, temporal.decay_scores(ext.scores, colsum[..., :ct], o.gamma), 0.0),
-                           ext.scores)
-        s_new = colsum[..., -n:]  # [L, H, N]
-
-        # 2. window: destination of each valid chunk token, and the token it displaces
-        f = jnp.repeat(frame_idx, p)  # [N] frame of each token
-        fv = jnp.repeat(frame_valid, p)  # [N]
-        tok = jnp.tile(jnp.arange(p, dtype=jnp.int32), t)
-        win_pos = ((f - 1) % s) * p + tok  # position inside the window region
-        is_ref = f == 0
-        dest = jnp.where(fv, jnp.where(is_ref, tok, p + win_pos), c)  # [N] cache slot (c: dropped)
-        leave = p + win_pos  # displaced window slot (unused for the reference frame)
-        leave_ok = valid[..., leave] & ~is_ref & fv  # [L, H, N]
-        leave_slot = jnp.broadcast_to(ext.win_slot[win_pos], leave_ok.shape)
-        leave_code = jnp.broadcast_to(ext.win_code[win_pos], leave_ok.shape)
-
-        # 3. anchors among (old anchors ∪ leaving tokens), per (layer, head): [L, H, K + N, ...]
-        a0 = p + s * p
-        per_head = lambda x: jnp.swapaxes(x, 1, 2)  # [L, M, H, D] -> [L, H, M, D]  # noqa: E731
-        cand_k = jnp.concatenate([per_head(kc[:, a0:ct]), per_head(kc[:, leave])], axis=2)
-        cand_v = jnp.concatenate([per_head(vc[:, a0:ct]), per_head(vc[:, leave])], axis=2)
-        cand_s = jnp.concatenate([scores[..., a0:ct], scores[..., leave]], axis=-1)
-        cand_ok = jnp.concatenate([valid[..., a0:ct], leave_ok], axis=-1)
-        cand_slot = jnp.concatenate([ext.anc_slot, leave_slot], axis=-1)
-        cand_code = jnp.concatenate([ext.anc_code, leave_code], axis=-1)
-        rng, sub = jax.random.split(ext.rng)
-        m_all = cand_s.shape[-1]
-        if k_anc > 0:
-            keep, keep_ok, ev, ev_ok = temporal.select_anchors(cand_s, cand_ok, k_anc, mode=o.selection, rng=sub)
-            same = jnp.broadcast_to(jnp.arange(k_anc, dtype=jnp.int32), keep.shape)  # no valid frame: keep as is
-            keep = jnp.where(ok, keep, same)
-            keep_ok = jnp.where(ok, keep_ok, valid[..., a0:ct])
-        else:
-            ev = jnp.broadcast_to(jnp.arange(m_all, dtype=jnp.int32), cand_s.shape)
-            ev_ok = cand_ok
-        ev_ok = ev_ok & ok
-        take = lambda x, i: jnp.take_along_axis(x, i, axis=2)  # noqa: E731
-        take4 = lambda x, i: jnp.take_along_axis(x, i[..., None], axis=2)  # noqa: E731
-        ev_slot = jnp.where(ev_ok, take(cand_slot, ev), -1)
-        ev_code = jnp.where(ev_ok, take(cand_code, ev), -1)
-        ev_score = jnp.where(ev_ok, take(cand_s, ev), -jnp.inf)
-
-        # write: the chunk into the reference/window slots, the new anchors
-        kc = kc.at[:, dest].set(k_new.astype(kc.dtype), mode="drop")
-        vc = vc.at[:, dest].set(v_new.astype(vc.dtype), mode="drop")
-        scores = scores.at[..., dest].set(s_new, mode="drop")
-        valid = valid.at[..., dest].set(True, mode="drop")
-        win_dst = jnp.where(is_ref | ~fv, s * p, win_pos)
-        win_slot = ext.win_slot.at[win_dst].set(tok_slot, mode="drop")
-        win_code = ext.win_code.at[win_dst].set(tok_code, mode="drop")
-        anc_slot, anc_code = ext.anc_slot, ext.anc_code
-        if k_anc > 0:
-            kc = kc.at[:, a0:ct].set(per_head(take4(cand_k, keep)))
-            vc = vc.at[:, a0:ct].set(per_head(take4(cand_v, keep)))
-            scores = scores.at[..., a0:ct].set(jnp.where(keep_ok, take(cand_s, keep), 0.0))
-            valid = valid.at[..., a0:ct].set(keep_ok)
-            anc_slot = jnp.where(keep_ok, take(cand_slot, keep), -1)
-            anc_code = jnp.where(keep_ok, take(cand_code, keep), -1)
-        rng = jnp.where(ok, rng, ext.rng)
-        return _Temporal(kc, vc, scores, valid, win_slot, win_code, anc_slot, anc_code, rng,
-                         take4(cand_k, ev), take4(cand_v, ev), ev_score, ev_slot, ev_code)
 
     # -- memory ------------------------------------------------------------------------------------------------
     def entry_bytes(self) -> int:

@@ -69,28 +69,49 @@ def _is_prng_key(rng) -> bool:
     return rng.dtype == jnp.uint32 and len(rng.shape) == 1  # raw key, e.g. PRNGKey(0)
 
 
-def _select_anchors_impl(scores, valid, rng, k: int, mode: SelectionMode):
-    TRACE_COUNTS["select_anchors"] += 1
-    L, H, M = scores.shape
+def _rank_keys(scores, mode: SelectionMode, rng):
+    """Ascending sort key of the candidates [..., M]: -score (TOP_K; NaN as -inf, -0.0 as 0.0) or random bits
+    drawn with `rng` in the shape of `scores` (RANDOM)."""
     if mode is SelectionMode.TOP_K:
         s = scores.astype(jnp.float32)
         s = jnp.where(jnp.isnan(s), -jnp.inf, s)
         s = jnp.where(s == 0.0, 0.0, s)  # -0.0 ties with 0.0
-        rank_key = -s  # ascending sort = descending score
-    else:
-        rank_key = jax.random.bits(rng, (L, H, M), jnp.uint32)
+        return -s  # ascending sort = descending score
+    return jax.random.bits(rng, scores.shape, jnp.uint32)
+
+
+def _order_candidates(rank_key, valid, k: int):
+    """The selection given the sort keys: rank_key, valid [..., M] -> (keep_idx, keep_valid, evict_idx,
+    evict_valid) as `select_anchors` returns them (any number of leading axes)."""
+    ax = rank_key.ndim - 1
     invalid = (~valid).astype(jnp.int32)
-    iota = jnp.broadcast_to(jnp.arange(M, dtype=jnp.int32), (L, H, M))
+    iota = jax.lax.broadcasted_iota(jnp.int32, rank_key.shape, ax)
     # Valid first, then by rank key, then by candidate index.
-    _, _, order = jax.lax.sort((invalid, rank_key, iota), dimension=2, num_keys=3)  # [L, H, M]
+    _, _, order = jax.lax.sort((invalid, rank_key, iota), dimension=ax, num_keys=3)  # [..., M]
     keep_idx = order[..., :k]
-    keep_valid = jnp.take_along_axis(valid, keep_idx, axis=2)
+    keep_valid = jnp.take_along_axis(valid, keep_idx, axis=ax)
     # Evicted candidates: valid ones first, each group by ascending candidate index.
     ev = order[..., k:]
-    ev_valid = jnp.take_along_axis(valid, ev, axis=2)
-    _, evict_idx = jax.lax.sort(((~ev_valid).astype(jnp.int32), ev), dimension=2, num_keys=2)
-    evict_valid = jnp.take_along_axis(valid, evict_idx, axis=2)
+    ev_valid = jnp.take_along_axis(valid, ev, axis=ax)
+    _, evict_idx = jax.lax.sort(((~ev_valid).astype(jnp.int32), ev), dimension=ax, num_keys=2)
+    evict_valid = jnp.take_along_axis(valid, evict_idx, axis=ax)
     return keep_idx, keep_valid, evict_idx, evict_valid
+
+
+def _select_anchors_impl(scores, valid, rng, k: int, mode: SelectionMode):
+    TRACE_COUNTS["select_anchors"] += 1
+    return _order_candidates(_rank_keys(scores, mode, rng), valid, k)
+
+
+def select_anchors_batched(scores, valid, k: int, *, mode: SelectionMode, rngs=None):
+    """`select_anchors` for B streams at once, inside a jitted caller (no vmap, no checks): scores, valid
+    [B, L, H, M]; rngs [B, ...] one PRNG key per stream (RANDOM; the stream's bits are drawn exactly as
+    `select_anchors(scores[b], ..., rng=rngs[b])` draws them). Returns the four arrays with the leading B."""
+    if mode is SelectionMode.RANDOM:
+        key = jax.vmap(lambda r: _rank_keys(scores[0], mode, r))(rngs)  # the draw only, per stream
+    else:
+        key = _rank_keys(scores, mode, None)
+    return _order_candidates(key, valid, k)
 
 
 _select_anchors_jit = jax.jit(_select_anchors_impl, static_argnames=("k", "mode"))

@@ -547,7 +547,50 @@ def _mix(za: jax.Array, a: jax.Array, wb: jax.Array, b: jax.Array) -> jax.Array:
     return (za[..., None] * a + wb[..., None] * b) / (za + wb)[..., None]
 
 
-def _merge_step(st: dict, km, vm, kn, sm, active, lam, weighting: MergeWeighting) -> dict:
+def _aggregate(Ek, Ev, Es, Enrm, Gk, Gv, Gz, Gn, Gs, Gnrm, Gval, weighting: MergeWeighting):
+    """Steps 3)-5) of Algorithm 1 for groups whose buffer is full ("..." = [A] groups, every one aggregating):
+    aggregate the buffer around its pivot, re-merge if G is full, insert the aggregate. Returns the new
+    (Gk, Gv, Gz, Gn, Gs, Gnrm, Gval)."""
+    G, E = Gval.shape[-1], Es.shape[-1]
+    neg_inf = jnp.float32(-jnp.inf)
+    iota_g = jax.lax.broadcasted_iota(jnp.int32, Gval.shape, Gval.ndim - 1)
+    iota_e = jax.lax.broadcasted_iota(jnp.int32, Es.shape, Es.ndim - 1)
+    # 3) the buffer (all E entries valid here) around its highest-scored pivot (first on ties)
+    oh_q = iota_e == _first_argmax(Es)[..., None]
+    kq = _pick(Ek, oh_q)
+    om = _weight(_cos(_dots(Ek, kq), Enrm, _pick(Enrm, oh_q)[..., None]), weighting)  # [..., E]
+    z_new = jnp.sum(om, axis=-1)
+    k_new = jnp.sum(om[..., None] * Ek, axis=-2) / z_new[..., None]
+    v_new = jnp.sum(om[..., None] * Ev, axis=-2) / z_new[..., None]
+    s_new = _pick(Es, oh_q)
+    # 4) full G: fold the lowest-Z representative l into its most similar other one p2
+    remerge = jnp.all(Gval, axis=-1)
+    oh_l = iota_g == _first_argmax(jnp.where(Gval, -Gz, neg_inf))[..., None]
+    kl, zl = _pick(Gk, oh_l), _pick(Gz, oh_l)
+    cos_l = jnp.where(Gval & ~oh_l, _cos(_dots(Gk, kl), Gnrm, _pick(Gnrm, oh_l)[..., None]), neg_inf)
+    cos_2 = jnp.max(cos_l, axis=-1)
+    oh_2 = iota_g == jnp.min(jnp.where(cos_l == cos_2[..., None], iota_g, G), axis=-1)[..., None]
+    w_hat = zl if weighting is MergeWeighting.UNIFORM else zl * jnp.exp(cos_2 - 1.0)
+    z2 = _pick(Gz, oh_2)
+    rk = _mix(z2, _pick(Gk, oh_2), w_hat, kl)
+    rv = _mix(z2, _pick(Gv, oh_2), w_hat, _pick(Gv, oh_l))
+    at_2 = oh_2 & remerge[..., None]
+    Gval = Gval & ~(oh_l & remerge[..., None])  # pop l
+    # 5) the aggregate goes into the lowest free slot
+    at_new = iota_g == _first_argmax((~Gval).astype(jnp.int32))[..., None]
+    up_k = jnp.where(at_2[..., None], rk[..., None, :], k_new[..., None, :])
+    up_v = jnp.where(at_2[..., None], rv[..., None, :], v_new[..., None, :])
+    at_up = at_2 | at_new
+    Gk = jnp.where(at_up[..., None], up_k, Gk)
+    Gv = jnp.where(at_up[..., None], up_v, Gv)
+    Gz = jnp.where(at_2, (z2 + w_hat)[..., None], jnp.where(at_new, z_new[..., None], Gz))
+    Gn = jnp.where(at_2, Gn + _pick(Gn, oh_l)[..., None], jnp.where(at_new, jnp.float32(E), Gn))
+    Gs = jnp.where(at_2, jnp.maximum(Gs, _pick(Gs, oh_l)[..., None]), jnp.where(at_new, s_new[..., None], Gs))
+    Gnrm = jnp.where(at_2, _norm(rk)[..., None], jnp.where(at_new, _norm(k_new)[..., None], Gnrm))
+    return Gk, Gv, Gz, Gn, Gs, Gnrm, Gval | at_new
+
+
+def _merge_step(st: dict, km, vm, kn, sm, active, lam, weighting: MergeWeighting, agg_parts: int = 8) -> dict:
     """Algorithm 1 for ONE incoming token per voxel group, vectorized over groups ("..." = [R, S]).
 
     st: the gathered block state, float32 / bool / int32: g_k, g_v [..., G, D], g_z, g_n, g_score, g_nrm
@@ -555,29 +598,39 @@ def _merge_step(st: dict, km, vm, kn, sm, active, lam, weighting: MergeWeighting
     buffer is a prefix of that length). km, vm [..., D] the incoming token, kn [...] its clamped key norm,
     sm [...] its score, active [...] bool (a token is there).
 
-    Written for few, large ops: every per-entry read is a one-hot select-and-sum (no gathers), the representative
-    table is rewritten once per step for the one-to-one merge and once more only when some group of the block
-    aggregates (`lax.cond`), and norms are carried instead of recomputed.
+    The work per group and step follows what the step does, not the G + E entries a group holds: the
+    D-wide entries are read and written one row at a time (a gather of the best representative, scatters of
+    the merged representative and of the appended buffer entry); only the cosines read all G keys. The
+    aggregation (steps 3-5, D-wide over E and G) runs only for the groups whose buffer fills on this step:
+    they are listed and processed ceil(groups / agg_parts) at a time (as many passes as needed: the cost follows
+    the groups that aggregate), each pass gathering their state, aggregating, and scattering it back.
     """
     Gk, Gv, Gz, Gn, Gs, Gnrm, Gval = (st[x] for x in ("g_k", "g_v", "g_z", "g_n", "g_score", "g_nrm", "g_valid"))
     Ek, Ev, Es, Enrm, e_len = (st[x] for x in ("e_k", "e_v", "e_score", "e_nrm", "e_len"))
     G, E = Gval.shape[-1], Es.shape[-1]
+    grp = Gval.shape[:-1]  # [R, S]
+    Q = math.prod(grp)
     neg_inf = jnp.float32(-jnp.inf)
     iota_g = jax.lax.broadcasted_iota(jnp.int32, Gval.shape, Gval.ndim - 1)
     iota_e = jax.lax.broadcasted_iota(jnp.int32, Es.shape, Es.ndim - 1)
+    qi = jnp.arange(Q, dtype=jnp.int32)
+    flat = lambda x: x.reshape((Q,) + x.shape[len(grp):])  # noqa: E731  [R, S, ...] -> [Q, ...]
 
     # 1) One-to-one merge into the most similar representative (cos >= lam; first max on ties).
     cos_g = jnp.where(Gval, _cos(_dots(Gk, km), Gnrm, kn[..., None]), neg_inf)  # [..., G]
     cos_p = jnp.max(cos_g, axis=-1)
-    oh_p = iota_g == jnp.min(jnp.where(cos_g == cos_p[..., None], iota_g, G), axis=-1)[..., None]
+    p = jnp.min(jnp.where(cos_g == cos_p[..., None], iota_g, G), axis=-1) % G  # [...]
+    oh_p = iota_g == p[..., None]
     do_merge = active & (cos_p >= lam)  # cos_p = -inf when G is empty
     at_p = oh_p & do_merge[..., None]
     w = _weight(cos_p, weighting)
     zp = _pick(Gz, oh_p)
-    mk = _mix(zp, _pick(Gk, oh_p), w, km)
-    mv = _mix(zp, _pick(Gv, oh_p), w, vm)
-    Gk = jnp.where(at_p[..., None], mk[..., None, :], Gk)
-    Gv = jnp.where(at_p[..., None], mv[..., None, :], Gv)
+    fp = flat(p)
+    mk = _mix(zp, flat(Gk)[qi, fp].reshape(km.shape), w, km)
+    mv = _mix(zp, flat(Gv)[qi, fp].reshape(vm.shape), w, vm)
+    dst_p = jnp.where(flat(do_merge), fp, G)  # out of range: no write
+    Gk = flat(Gk).at[qi, dst_p].set(flat(mk), mode="drop").reshape(Gk.shape)
+    Gv = flat(Gv).at[qi, dst_p].set(flat(mv), mode="drop").reshape(Gv.shape)
     Gz = jnp.where(at_p, (zp + w)[..., None], Gz)
     Gn = jnp.where(at_p, Gn + 1.0, Gn)
     Gs = jnp.where(at_p, jnp.maximum(Gs, sm[..., None]), Gs)
@@ -586,53 +639,31 @@ def _merge_step(st: dict, km, vm, kn, sm, active, lam, weighting: MergeWeighting
     # 2) Otherwise append to the buffer at position e_len.
     append = active & ~do_merge
     at_e = (iota_e == e_len[..., None]) & append[..., None]  # [..., E]
-    Ek = jnp.where(at_e[..., None], km[..., None, :], Ek)
-    Ev = jnp.where(at_e[..., None], vm[..., None, :], Ev)
+    dst_e = jnp.where(flat(append), flat(e_len), E)
+    Ek = flat(Ek).at[qi, dst_e].set(flat(km), mode="drop").reshape(Ek.shape)
+    Ev = flat(Ev).at[qi, dst_e].set(flat(vm), mode="drop").reshape(Ev.shape)
     Es = jnp.where(at_e, sm[..., None], Es)
     Enrm = jnp.where(at_e, kn[..., None], Enrm)
     do_agg = append & (e_len + 1 == E)
     e_len = jnp.where(do_agg, 0, e_len + append.astype(jnp.int32))
-    g_state = (Gk, Gv, Gz, Gn, Gs, Gnrm, Gval)
 
-    def aggregate(g_state):
-        """3)-5) for the groups whose buffer is full: aggregate, re-merge if G is full, insert."""
-        Gk, Gv, Gz, Gn, Gs, Gnrm, Gval = g_state
-        # 3) the buffer (all E entries valid here) around its highest-scored pivot (first on ties)
-        oh_q = iota_e == _first_argmax(Es)[..., None]
-        kq = _pick(Ek, oh_q)
-        om = _weight(_cos(_dots(Ek, kq), Enrm, _pick(Enrm, oh_q)[..., None]), weighting)  # [..., E]
-        z_new = jnp.sum(om, axis=-1)
-        k_new = jnp.sum(om[..., None] * Ek, axis=-2) / z_new[..., None]
-        v_new = jnp.sum(om[..., None] * Ev, axis=-2) / z_new[..., None]
-        s_new = _pick(Es, oh_q)
-        # 4) full G: fold the lowest-Z representative l into its most similar other one p2
-        remerge = do_agg & jnp.all(Gval, axis=-1)
-        oh_l = iota_g == _first_argmax(jnp.where(Gval, -Gz, neg_inf))[..., None]
-        kl, zl = _pick(Gk, oh_l), _pick(Gz, oh_l)
-        cos_l = jnp.where(Gval & ~oh_l, _cos(_dots(Gk, kl), Gnrm, _pick(Gnrm, oh_l)[..., None]), neg_inf)
-        cos_2 = jnp.max(cos_l, axis=-1)
-        oh_2 = iota_g == jnp.min(jnp.where(cos_l == cos_2[..., None], iota_g, G), axis=-1)[..., None]
-        w_hat = zl if weighting is MergeWeighting.UNIFORM else zl * jnp.exp(cos_2 - 1.0)
-        z2 = _pick(Gz, oh_2)
-        rk = _mix(z2, _pick(Gk, oh_2), w_hat, kl)
-        rv = _mix(z2, _pick(Gv, oh_2), w_hat, _pick(Gv, oh_l))
-        at_2 = oh_2 & remerge[..., None]
-        Gval = Gval & ~(oh_l & remerge[..., None])  # pop l
-        # 5) the aggregate goes into the lowest free slot
-        at_new = (iota_g == _first_argmax((~Gval).astype(jnp.int32))[..., None]) & do_agg[..., None]
-        up_k = jnp.where(at_2[..., None], rk[..., None, :], k_new[..., None, :])
-        up_v = jnp.where(at_2[..., None], rv[..., None, :], v_new[..., None, :])
-        at_up = at_2 | at_new
-        Gk = jnp.where(at_up[..., None], up_k, Gk)
-        Gv = jnp.where(at_up[..., None], up_v, Gv)
-        Gz = jnp.where(at_2, (z2 + w_hat)[..., None], jnp.where(at_new, z_new[..., None], Gz))
-        Gn = jnp.where(at_2, Gn + _pick(Gn, oh_l)[..., None], jnp.where(at_new, jnp.float32(E), Gn))
-        Gs = jnp.where(at_2, jnp.maximum(Gs, _pick(Gs, oh_l)[..., None]), jnp.where(at_new, s_new[..., None], Gs))
-        Gnrm = jnp.where(at_2, _norm(rk)[..., None], jnp.where(at_new, _norm(k_new)[..., None], Gnrm))
-        return Gk, Gv, Gz, Gn, Gs, Gnrm, Gval | at_new
+    # 3)-5) for the groups whose buffer is full, A at a time
+    A = -(-Q // agg_parts)
+    n_agg = jnp.sum(do_agg, dtype=jnp.int32)
+    todo = jnp.nonzero(flat(do_agg), size=Q, fill_value=Q)[0].astype(jnp.int32)  # aggregating groups first
+    todo = jnp.concatenate([todo, jnp.full((A,), Q, jnp.int32)])
+    e_state = tuple(flat(x) for x in (Ek, Ev, Es, Enrm))
 
-    g_state = jax.lax.cond(jnp.any(do_agg), aggregate, lambda g: g, g_state)
-    Gk, Gv, Gz, Gn, Gs, Gnrm, Gval = g_state
+    def agg_pass(carry):
+        i, g = carry
+        idx = jax.lax.dynamic_slice_in_dim(todo, i * A, A)  # [A], Q = padding
+        src = jnp.minimum(idx, Q - 1)
+        out = _aggregate(*(x[src] for x in e_state), *(x[src] for x in g), weighting=weighting)
+        return i + 1, tuple(x.at[idx].set(y, mode="drop") for x, y in zip(g, out))
+
+    g_flat = tuple(flat(x) for x in (Gk, Gv, Gz, Gn, Gs, Gnrm, Gval))
+    _, g_flat = jax.lax.while_loop(lambda c: c[0] * A < n_agg, agg_pass, (jnp.zeros((), jnp.int32), g_flat))
+    Gk, Gv, Gz, Gn, Gs, Gnrm, Gval = (x.reshape(grp + x.shape[1:]) for x in g_flat)
     return dict(g_k=Gk, g_v=Gv, g_z=Gz, g_n=Gn, g_score=Gs, g_nrm=Gnrm, g_valid=Gval,
                 e_k=Ek, e_v=Ev, e_score=Es, e_nrm=Enrm, e_len=e_len)
 
