@@ -6,8 +6,8 @@
 Warms the cache with `--warm` full updates of `bench/stac_update.py`'s synthetic outputs (scene `--scene`), then,
 on the next chunk, times the parts of `StacPolicy.update` separately (each jitted alone, median of `--repeats`):
 voxels (patch points, voxelize, assign_slots), temporal (scores, window, anchors, eviction), merge (Algorithm 1 on
-the evicted tokens), retrieve (neighbour slots, touch, gather), and the whole update. Prints the flops/bytes
-XLA's cost analysis gives for each part, and writes bench/out/stac_update_profile.json.
+the evicted tokens), retrieve (neighbour slots, touch, gather), and the whole update. Prints process CPU time
+(a shared machine's load inflates wall time) and the flops/bytes XLA's cost analysis gives for each part, and writes bench/out/stac_update_profile.json.
 """
 from __future__ import annotations
 
@@ -43,18 +43,19 @@ def timed(name, fn, args, repeats, rows):
     t0 = time.perf_counter()
     comp = jfn.lower(*args).compile()
     compile_s = time.perf_counter() - t0
-    times = []
+    times, cpus = [], []
     for _ in range(repeats):
         first = jax.block_until_ready(jax.tree.map(lambda x: jnp.array(x, copy=True), args[0]))
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         res = jax.block_until_ready(comp(first, *args[1:]))
         times.append(time.perf_counter() - t0)
+        cpus.append(time.process_time() - c0)
     cost = comp.cost_analysis()
     cost = cost[0] if isinstance(cost, (list, tuple)) else (cost or {})
-    row = dict(part=name, run_s=float(np.median(times)), compile_s=compile_s,
+    row = dict(part=name, run_s=float(np.median(times)), cpu_s=float(np.median(cpus)), compile_s=compile_s,
                flops=float(cost.get("flops", -1)), bytes_accessed=float(cost.get("bytes accessed", -1)))
     rows.append(row)
-    print(f"  {name:10s} run {row['run_s']:8.3f} s  compile {compile_s:6.1f} s  flops {row['flops']:.3g}  "
+    print(f"  {name:10s} run {row['run_s']:8.3f} s  cpu {row['cpu_s']:8.3f} s  compile {compile_s:6.1f} s  flops {row['flops']:.3g}  "
           f"bytes {row['bytes_accessed']:.3g}", flush=True)
     return res
 
@@ -121,14 +122,15 @@ def main():
         tmp = timed("temporal", lambda c, out, s, cd: policy._temporal(c, out, fi, fv, stream_ok, s, cd),
                     (cache, out, tok_slot, tok_code), args.repeats, rows)
     if "merge" in parts:
-        ev = (tmp.ev_slot, tmp.ev_code, tmp.ev_k, tmp.ev_v, tmp.ev_score)
+        ev = (tmp.ev_slot, tmp.ev_code, tmp.ev_row, tmp.ev_score)
         n_ev = np.asarray(tmp.ev_slot >= 0).sum(-1)
         rows_ev = np.asarray(tmp.ev_slot).reshape(-1, tmp.ev_slot.shape[-1])
         biggest = max([np.bincount(x[x >= 0]).max() for x in rows_ev if (x >= 0).any()] or [0])
         print(f"  evicted tokens with a voxel per (layer, head): {n_ev.mean():.0f}; largest group {biggest}",
               flush=True)
         del tmp
-        store3 = timed("merge", lambda st, *e: policy._merge_evicted(st, tmp_like(*e)), (store2,) + ev,
+        store3 = timed("merge", lambda st, ok, ov, *e: policy._merge_evicted(st, tmp_like(*e), ok, ov),
+                       (store2, cache.agg.k, cache.agg.v) + ev,
                        args.repeats, rows)
         del store3
     if "retrieve" in parts:
@@ -147,8 +149,8 @@ def main():
 
 
 class _Ev:
-    def __init__(self, ev_slot, ev_code, ev_k, ev_v, ev_score):
-        self.ev_slot, self.ev_code, self.ev_k, self.ev_v, self.ev_score = ev_slot, ev_code, ev_k, ev_v, ev_score
+    def __init__(self, ev_slot, ev_code, ev_row, ev_score):
+        self.ev_slot, self.ev_code, self.ev_row, self.ev_score = ev_slot, ev_code, ev_row, ev_score
 
 
 def tmp_like(*e):

@@ -156,3 +156,19 @@ def test_select_anchors_compiles_once():
         scores, valid = _candidates(rng, 0.5)
         tp.select_anchors(jnp.asarray(scores), jnp.asarray(valid), 5)
     assert tp.TRACE_COUNTS["select_anchors"] == first
+
+
+@pytest.mark.parametrize("mode", [SelectionMode.TOP_K, SelectionMode.RANDOM])
+def test_batched_selection_equals_per_stream_selection(mode):
+    """The STAC update selects anchors for B streams at once (no vmap); each stream's selection equals
+    `select_anchors` on that stream alone (RANDOM: drawn with that stream's key)."""
+    rng = np.random.default_rng(9)
+    scores = jnp.asarray(rng.normal(size=(3, 2, 4, 30)).astype(np.float32))
+    scores = scores.at[:, :, :, :5].set(1.0)  # ties
+    valid = jnp.asarray(rng.random((3, 2, 4, 30)) < np.array([0.1, 0.6, 1.0])[:, None, None, None])
+    keys = jax.random.split(jax.random.PRNGKey(3), 3)
+    got = jax.jit(lambda s, v, r: tp.select_anchors_batched(s, v, 7, mode=mode, rngs=r))(scores, valid, keys)
+    for b in range(3):
+        want = tp.select_anchors(scores[b], valid[b], 7, mode=mode, rng=keys[b])
+        for x, y in zip(got, want):
+            np.testing.assert_array_equal(x[b], y)

@@ -442,3 +442,28 @@ def test_one_voxel_and_spread_tokens_match_reference_with_many_tokens():
             rng.permutation(V)[:N].astype(np.int32), (L, H, N)).copy()
         store = _run(store, ref, slot, k, v, score, 0.7, MergeWeighting.COSINE_EXP, group_block=8)
         assert_matches(store, ref)
+
+
+def test_merge_token_rows_equals_merge_tokens_of_the_gathered_rows():
+    """Tokens read from a table by row (the STAC update reads evicted tokens straight from the KV cache) merge
+    exactly as the same tokens passed as arrays; bad shapes are refused."""
+    L, H, V, G, E, D, N, T = 2, 3, 16, 3, 4, 8, 40, 500
+    rng = np.random.default_rng(32)
+    store = vx.init_voxel_store(L, H, V, G, E, D, jnp.float32, batch=2)
+    store, _ = vx.assign_slots(store, jnp.asarray(rng.integers(0, 30, (2, 20)).astype(np.int32)),
+                               jnp.ones((2, 20), bool))
+    slot = jnp.asarray(np.where(rng.random((2, L, H, N)) < 0.8, rng.integers(0, 14, (2, L, H, N)), -1).astype(np.int32))
+    score = jnp.asarray(rng.normal(size=(2, L, H, N)).astype(np.float32))
+    kt = jnp.asarray(rng.normal(size=(T, D)).astype(np.float32))
+    vt = jnp.asarray(rng.normal(size=(T, D)).astype(np.float32))
+    kt = kt.at[:20].set(kt[20])  # some rows alike, so one-to-one merges happen
+    rows = jnp.asarray(rng.integers(0, T, (2, L, H, N)).astype(np.int32))
+    got = vx.merge_token_rows(store, slot, kt, vt, rows, score, lam=0.6)
+    want = vx.merge_tokens(store, slot, kt[rows], vt[rows], score, lam=0.6)
+    assert int(np.asarray(want.n_g).sum()) > 0 and int(np.asarray(want.n_e).sum()) > 0
+    for name, x, y in zip(vx.VoxelStore._fields, got, want):
+        np.testing.assert_array_equal(x, y, err_msg=name)
+    with pytest.raises(ValueError, match="rows"):
+        vx.merge_token_rows(store, slot, kt, vt, rows[:, :, :, :-1], score)
+    with pytest.raises(ValueError, match="batched"):
+        vx.merge_token_rows(jax.tree.map(lambda x: x[0], store), slot[0], kt, vt, rows[0], score[0])

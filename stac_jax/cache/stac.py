@@ -65,8 +65,8 @@ class _Temporal(NamedTuple):
     anc_slot: jnp.ndarray
     anc_code: jnp.ndarray
     rng: jnp.ndarray
-    ev_k: jnp.ndarray  # [B, L, H, Nev, D] evicted tokens (Nev = K + N), valid ones first in arrival order
-    ev_v: jnp.ndarray
+    ev_row: jnp.ndarray  # [B, L, H, Nev] evicted tokens (Nev = K + N), valid ones first in arrival order, as
+    # rows of the OLD cache k/v [L, B, C, H, D] read as [L*B*C*H, D] tables (the tokens are not copied out)
     ev_score: jnp.ndarray  # [B, L, H, Nev]
     ev_slot: jnp.ndarray  # [B, L, H, Nev] voxel slot (-1: none or not evicted)
     ev_code: jnp.ndarray  # [B, L, H, Nev]
@@ -173,7 +173,8 @@ class StacPolicy:
         per_lh = lambda x: jnp.sum(x, axis=tuple(range(1, x.ndim)), dtype=jnp.int32) // lh  # noqa: E731
         stats = {"anchors": per_lh(tmp.valid[..., p + s * p:ct]), "evicted_tokens": per_lh(jnp.isfinite(tmp.ev_score))}
         if store is not None:
-            store, retrieved, n_ret, overflow = self._spatial(store, tmp, ijk, has, stream_ok, now, r)
+            store, retrieved, n_ret, overflow = self._spatial(store, tmp, ijk, has, stream_ok, now, r,
+                                                              cache.agg.k, cache.agg.v)
             rk, rv, rbias, source = retrieved
             first = jnp.min(jnp.where(frame_valid, frame_idx, jnp.iinfo(jnp.int32).max), axis=1)  # [B]
             n_revisit = count_revisits(first_seen, source, first - o.revisit_frames)
@@ -284,20 +285,30 @@ class StacPolicy:
         bi = jnp.arange(b)[:, None, None, None]
         hi = jnp.arange(hd)[None, :, None]
 
-        def ev_rows(x):  # x [L, B, C, H, D] at the evicted candidates -> [B, L, H, Nev, D]
-            at = take(cand_bc, ev)  # [B, L, H, Nev] cache slots
-            return x[li.reshape(1, lyr, 1, 1), bi, at, hi.reshape(1, 1, hd, 1)]
+        ev_at = take(cand_bc, ev)  # [B, L, H, Nev] cache slots of the evicted tokens
+        ev_row = ((li.reshape(1, lyr, 1, 1) * b + bi) * c + ev_at) * hd + hi.reshape(1, 1, hd, 1)
 
-        ev_k, ev_v = ev_rows(kc), ev_rows(vc)
+        # The new temporal region, built in ONE gather per array (no in-place update: the anchors and evicted
+        # tokens are read from slots the chunk overwrites, and an in-place write makes XLA copy the whole cache
+        # first): slot c of [0, Ct) takes the chunk token written there, else the old slot src[l, b, c, h]
+        # (itself for the reference/window slots, the chosen candidate's slot for the anchor slots). The
+        # retrieved region [Ct, C) is carried over here and rewritten by the retrieval.
+        b2 = jnp.arange(b)[:, None]
+        tok_at = jnp.full((b, ct), -1, jnp.int32).at[b2, dest].set(jnp.arange(n, dtype=jnp.int32)[None],
+                                                                   mode="drop")  # [B, Ct] chunk token or -1
+        src = jnp.broadcast_to(jnp.arange(ct, dtype=jnp.int32)[None, None, :, None], (lyr, b, ct, hd))
         if k_anc > 0:
             anc_at = jnp.transpose(take(cand_bc, keep), (1, 0, 3, 2))  # [L, B, K, H] cache slots of the anchors
-            new_anc = lambda x: x[li, bi.reshape(1, b, 1, 1), anc_at, hi.reshape(1, 1, 1, hd)]  # noqa: E731
-            anc_k, anc_v = new_anc(kc), new_anc(vc)  # [L, B, K, H, D]
+            src = jnp.concatenate([src[:, :, :a0], anc_at], axis=2)
+        lix, bix, hix = li.reshape(lyr, 1, 1, 1), bi.reshape(1, b, 1, 1), hi.reshape(1, 1, 1, hd)
+        from_new = (tok_at >= 0)[None, :, :, None, None]
+        new_at = jnp.broadcast_to(jnp.maximum(tok_at, 0)[None, :, :, None], src.shape)
 
-        # write: the chunk into the reference/window slots, the new anchors
-        b2 = jnp.arange(b)[:, None]
-        kc = kc.at[:, b2, dest].set(out.agg_k.astype(kc.dtype), mode="drop")
-        vc = vc.at[:, b2, dest].set(out.agg_v.astype(vc.dtype), mode="drop")
+        def rebuilt(old, new):  # old [L, B, C, H, D], new [L, B, N, H, D] -> [L, B, C, H, D]
+            region = jnp.where(from_new, new[lix, bix, new_at, hix].astype(old.dtype), old[lix, bix, src, hix])
+            return jnp.concatenate([region, old[:, :, ct:]], axis=2)
+
+        kc, vc = rebuilt(kc, out.agg_k), rebuilt(vc, out.agg_v)
         scores = scores.at[b2, :, :, dest].set(jnp.transpose(s_new, (0, 3, 1, 2)), mode="drop")
         valid = valid.at[b2, :, :, dest].set(True, mode="drop")
         win_dst = jnp.where(is_ref | ~fv, s * p, win_pos)
@@ -305,23 +316,23 @@ class StacPolicy:
         win_code = ext.win_code.at[b2, win_dst].set(tok_code, mode="drop")
         anc_slot, anc_code = ext.anc_slot, ext.anc_code
         if k_anc > 0:
-            kc = kc.at[:, :, a0:ct].set(anc_k)
-            vc = vc.at[:, :, a0:ct].set(anc_v)
             scores = scores.at[..., a0:ct].set(jnp.where(keep_ok, take(cand_s, keep), 0.0))
             valid = valid.at[..., a0:ct].set(keep_ok)
             anc_slot = jnp.where(keep_ok, take(cand_slot, keep), -1)
             anc_code = jnp.where(keep_ok, take(cand_code, keep), -1)
         rng = jnp.where(ok[:, None], rng, ext.rng)
         return _Temporal(kc, vc, scores, valid, win_slot, win_code, anc_slot, anc_code, rng,
-                         ev_k, ev_v, ev_score, ev_slot, ev_code)
+                         ev_row, ev_score, ev_slot, ev_code)
 
-    def _spatial(self, store, tmp: _Temporal, ijk, has, stream_ok, now, r):
-        """Merge the evicted tokens into their voxels, then retrieve around the chunk's points (batched)."""
-        store = self._merge_evicted(store, tmp)
+    def _spatial(self, store, tmp: _Temporal, ijk, has, stream_ok, now, r, old_k, old_v):
+        """Merge the evicted tokens into their voxels, then retrieve around the chunk's points (batched).
+        old_k/old_v: the cache's k/v before this update (the evicted tokens are read from them)."""
+        store = self._merge_evicted(store, tmp, old_k, old_v)
         return self._retrieve(store, ijk, has, now, r)
 
-    def _merge_evicted(self, store, tmp: _Temporal):
-        """Algorithm 1 for the evicted tokens whose voxel is still the one they were assigned to."""
+    def _merge_evicted(self, store, tmp: _Temporal, old_k, old_v):
+        """Algorithm 1 for the evicted tokens whose voxel is still the one they were assigned to (read from the
+        cache's k/v before the update, old_k/old_v [L, B, C, H, D], by `tmp.ev_row`)."""
         o = self.o
         b = store.codes.shape[0]
         bi = jnp.arange(b)[:, None, None, None]
@@ -330,8 +341,9 @@ class StacPolicy:
         ev_slot = jnp.where((tmp.ev_slot >= 0) & (held == tmp.ev_code), tmp.ev_slot, -1)
         lost = jnp.sum((tmp.ev_slot >= 0) & (ev_slot < 0), axis=(1, 2, 3), dtype=jnp.int32)
         store = store._replace(dropped=store.dropped + lost // (ev_slot.shape[1] * ev_slot.shape[2]))
-        store = voxel.merge_tokens(store, ev_slot, tmp.ev_k, tmp.ev_v, tmp.ev_score, lam=o.merge_threshold,
-                                   weighting=o.weighting)
+        d = old_k.shape[-1]
+        store = voxel.merge_token_rows(store, ev_slot, old_k.reshape(-1, d), old_v.reshape(-1, d), tmp.ev_row,
+                                       tmp.ev_score, lam=o.merge_threshold, weighting=o.weighting)
         return store
 
     def _retrieve(self, store, ijk, has, now, r):

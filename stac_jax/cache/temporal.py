@@ -70,22 +70,57 @@ def _is_prng_key(rng) -> bool:
 
 
 def _rank_keys(scores, mode: SelectionMode, rng):
-    """Ascending sort key of the candidates [..., M]: -score (TOP_K; NaN as -inf, -0.0 as 0.0) or random bits
-    drawn with `rng` in the shape of `scores` (RANDOM)."""
+    """Ascending sort key of the candidates [..., M] (RANDOM: random bits drawn with `rng` in the shape of
+    `scores`); TOP_K: the scores themselves (ranked by `_top_k_order`)."""
     if mode is SelectionMode.TOP_K:
-        s = scores.astype(jnp.float32)
-        s = jnp.where(jnp.isnan(s), -jnp.inf, s)
-        s = jnp.where(s == 0.0, 0.0, s)  # -0.0 ties with 0.0
-        return -s  # ascending sort = descending score
+        return scores
     return jax.random.bits(rng, scores.shape, jnp.uint32)
 
 
-def _order_candidates(rank_key, valid, k: int):
-    """The selection given the sort keys: rank_key, valid [..., M] -> (keep_idx, keep_valid, evict_idx,
-    evict_valid) as `select_anchors` returns them (any number of leading axes)."""
+def _ordered_int(scores):
+    """float scores -> int32 keys in the same order (NaN as -inf, -0.0 as 0.0): the float's bits, with the
+    magnitude bits of negative numbers flipped. Every key is > int32 min."""
+    s = scores.astype(jnp.float32)
+    s = jnp.where(jnp.isnan(s), -jnp.inf, s)
+    s = jnp.where(s == 0.0, 0.0, s)  # -0.0 ties with 0.0
+    bits = jax.lax.bitcast_convert_type(s, jnp.int32)
+    return jnp.where(bits < 0, bits ^ jnp.int32(0x7FFFFFFF), bits)
+
+
+def _order_candidates(rank_key, valid, k: int, mode: SelectionMode = SelectionMode.RANDOM):
+    """The selection given the keys: rank_key, valid [..., M] -> (keep_idx, keep_valid, evict_idx,
+    evict_valid) as `select_anchors` returns them (any number of leading axes). TOP_K: rank_key are the
+    scores, ranked by `lax.top_k` on order-preserving int32 keys, valid candidates first, then (where fewer
+    than k are valid) invalid ones (top_k puts equal keys in index order); the evicted list is a stable
+    partition by counting. RANDOM: a 3-key sort (valid first, key, index). Both give the same order."""
     ax = rank_key.ndim - 1
-    invalid = (~valid).astype(jnp.int32)
+    M = rank_key.shape[-1]
     iota = jax.lax.broadcasted_iota(jnp.int32, rank_key.shape, ax)
+    if mode is SelectionMode.TOP_K:
+        key, low = _ordered_int(rank_key), jnp.iinfo(jnp.int32).min
+        if k > 0:
+            # valid candidates by score; where fewer than k are valid, the invalid ones follow, also by score
+            _, top_v = jax.lax.top_k(jnp.where(valid, key, low), k)
+            _, top_i = jax.lax.top_k(jnp.where(valid, low, key), k)
+            n_v = jnp.minimum(jnp.sum(valid, axis=ax, keepdims=True, dtype=jnp.int32), k)
+            j = jax.lax.broadcasted_iota(jnp.int32, top_v.shape, ax)
+            keep_idx = jnp.where(j < n_v, top_v, jnp.take_along_axis(top_i, jnp.maximum(j - n_v, 0), axis=ax))
+            keep_idx = keep_idx.astype(jnp.int32)
+        else:
+            keep_idx = jnp.zeros(rank_key.shape[:-1] + (0,), jnp.int32)
+        keep_valid = jnp.take_along_axis(valid, keep_idx, axis=ax)
+        lead_k = tuple(jax.lax.broadcasted_iota(jnp.int32, keep_idx.shape, d) for d in range(ax))
+        kept = jnp.zeros(rank_key.shape, jnp.bool_).at[lead_k + (keep_idx,)].set(True)
+        # Evicted candidates: valid ones first, each group by ascending candidate index (a stable partition).
+        ev_v, ev_i = ~kept & valid, ~kept & ~valid
+        n_v = jnp.sum(ev_v, axis=ax, keepdims=True, dtype=jnp.int32)
+        pos = jnp.where(ev_v, jnp.cumsum(ev_v, axis=ax, dtype=jnp.int32) - 1,
+                        jnp.where(ev_i, n_v + jnp.cumsum(ev_i, axis=ax, dtype=jnp.int32) - 1, M - k))
+        lead = tuple(jax.lax.broadcasted_iota(jnp.int32, pos.shape, d) for d in range(ax))
+        evict_idx = jnp.zeros(rank_key.shape[:-1] + (M - k,), jnp.int32).at[lead + (pos,)].set(iota, mode="drop")
+        evict_valid = jnp.take_along_axis(valid, evict_idx, axis=ax)
+        return keep_idx, keep_valid, evict_idx, evict_valid
+    invalid = (~valid).astype(jnp.int32)
     # Valid first, then by rank key, then by candidate index.
     _, _, order = jax.lax.sort((invalid, rank_key, iota), dimension=ax, num_keys=3)  # [..., M]
     keep_idx = order[..., :k]
@@ -100,7 +135,7 @@ def _order_candidates(rank_key, valid, k: int):
 
 def _select_anchors_impl(scores, valid, rng, k: int, mode: SelectionMode):
     TRACE_COUNTS["select_anchors"] += 1
-    return _order_candidates(_rank_keys(scores, mode, rng), valid, k)
+    return _order_candidates(_rank_keys(scores, mode, rng), valid, k, mode)
 
 
 def select_anchors_batched(scores, valid, k: int, *, mode: SelectionMode, rngs=None):
@@ -111,7 +146,7 @@ def select_anchors_batched(scores, valid, k: int, *, mode: SelectionMode, rngs=N
         key = jax.vmap(lambda r: _rank_keys(scores[0], mode, r))(rngs)  # the draw only, per stream
     else:
         key = _rank_keys(scores, mode, None)
-    return _order_candidates(key, valid, k)
+    return _order_candidates(key, valid, k, mode)
 
 
 _select_anchors_jit = jax.jit(_select_anchors_impl, static_argnames=("k", "mode"))

@@ -707,7 +707,8 @@ def _geometric_blocks(n_groups: int, cap: int) -> list[tuple[int, int]]:
     return blocks
 
 
-def _merge_tokens_impl(store: VoxelStore, slot, k, v, score, lam, weighting: MergeWeighting, group_block: int):
+def _merge_tokens_impl(store: VoxelStore, slot, k, v, score, lam, weighting: MergeWeighting, group_block: int,
+                       rows=None):
     TRACE_COUNTS["merge_tokens"] += 1
     L, H, V, G, E, D = store_dims(store)
     B, N = slot.shape[0], slot.shape[-1]
@@ -716,12 +717,15 @@ def _merge_tokens_impl(store: VoxelStore, slot, k, v, score, lam, weighting: Mer
     s_idx, g_start, g_count, g_slot = _group_tokens(slot.reshape(R, N), V, Ng)
     row_base = jnp.arange(R, dtype=jnp.int32)[:, None] * V  # flat store rows: r*V + slot
     tok_base = jnp.arange(R, dtype=jnp.int32)[:, None] * N  # flat token rows: r*N + position
-    # The tokens in (slot, index) order, once: rank r of the group starting at `start` is position start + r.
+    # Rank r of the group starting at `start` is sorted position start + r, i.e. flat token row order[...]: the
+    # loop reads its tokens' rows straight from k / v (no sorted copy of the tokens).
     order = (tok_base + s_idx).reshape(R * N)
-    k32 = k.astype(jnp.float32).reshape(R * N, D)[order]
-    v32 = v.astype(jnp.float32).reshape(R * N, D)[order]
+    if rows is None:  # k, v [B, L, H, N, D]
+        kf, vf = k.reshape(R * N, D), v.reshape(R * N, D)
+    else:  # k, v are tables [T, D] and rows [R, N] the table row of each token
+        kf, vf = k, v
+        order_rows = rows.reshape(R * N)[order]
     s32 = score.astype(jnp.float32).reshape(R * N)[order]
-    kn32 = _norm(k32)  # [R*N] clamped key norms
     lam = jnp.asarray(lam, jnp.float32)
     fields = {name: getattr(store, name).reshape((R * V,) + getattr(store, name).shape[4:])
               for name in _MERGE_FIELDS}  # [R*V, G|E, (D)]
@@ -743,8 +747,11 @@ def _merge_tokens_impl(store: VoxelStore, slot, k, v, score, lam, weighting: Mer
         def body(carry):
             r, st = carry
             active = r < count  # [R, S]
-            tok = tok_base + jnp.minimum(start + r, N - 1)  # [R, S] flat token rows
-            return r + 1, _merge_step(st, k32[tok], v32[tok], kn32[tok], s32[tok], active, lam, weighting)
+            tok = tok_base + jnp.minimum(start + r, N - 1)  # [R, S] flat sorted positions
+            src = (order if rows is None else order_rows)[tok]  # [R, S] flat token rows
+            km = kf[src].astype(jnp.float32)
+            return r + 1, _merge_step(st, km, vf[src].astype(jnp.float32), _norm(km), s32[tok], active, lam,
+                                      weighting)
 
         max_count = jnp.max(count)
         _, state = jax.lax.while_loop(lambda c: c[0] < max_count, body, (jnp.zeros((), jnp.int32), state))
@@ -833,11 +840,13 @@ def merge_tokens(
     that small gathered block, and the state is scattered back ONCE (distinct voxels, so no
     write conflicts). The sum over blocks of size x trip count is at most about 5x the number of
     tokens merged, so one voxel receiving every token costs about what spreading them does.
-    The loop body (`_merge_step`) is written for few, large ops: the tokens are put in (slot,
-    index) order once per call, key norms are computed once (tokens) or carried (entries), every
-    per-entry read is an exact one-hot select-and-sum, G is rewritten once per step for the
-    one-to-one merge, and the aggregation / re-merge / insertion runs (under `lax.cond`) only on
-    the steps where some group of the block fills its buffer. The processing order is the one above
+    The loop body (`_merge_step`) does per group what the step needs, not what the group holds: each
+    step reads its tokens' rows straight from k / v (through the sort order; no sorted copy), its key
+    norm once, carries the entries' norms, reads all G keys only for the cosines, gathers the chosen
+    representative and scatters ONE D-row (the merged representative or the appended buffer entry);
+    the aggregation / re-merge / insertion (D-wide over E and G) runs only for the groups whose buffer
+    fills on that step, listed and processed in passes of 1/8 of the block (as many as needed).
+    The processing order is the one above
     (unchanged), so the result is Algorithm 1's, equal to the sequential reference.
     Not donated: jit the caller with the store donated.
     """
@@ -863,6 +872,32 @@ def merge_tokens(
     out = _merge_tokens_jit(_add_batch(store), *(x[None] for x in args), lam, weighting=weighting,
                             group_block=group_block)
     return _drop_batch(out)
+
+
+def merge_token_rows(store: VoxelStore, slot: jax.Array, k_table: jax.Array, v_table: jax.Array, rows: jax.Array,
+                     score: jax.Array, *, lam=0.8, weighting: MergeWeighting = MergeWeighting.COSINE_EXP,
+                     group_block: int = 64) -> VoxelStore:
+    """`merge_tokens` on a batched store with the tokens' keys / values read from tables: token (b, l, h, n) is
+    row rows[b, l, h, n] of k_table / v_table [T, D] (e.g. a KV cache's slots, so that the evicted tokens are
+    never copied out of it). slot, rows, score [B, L, H, N]. Same result as `merge_tokens` with
+    k = k_table[rows], v = v_table[rows]. For jitted callers (no host checks of the row values)."""
+    check_store(store)
+    if not _is_batched(store):
+        raise ValueError("merge_token_rows takes a batched store (leading B axis)")
+    L, H, V, G, E, D = store_dims(store)
+    B = store.n_used.shape[0]
+    _check_array("slot", slot, (B, L, H, None), "int")
+    N = slot.shape[-1]
+    _check_array("rows", rows, (B, L, H, N), "int")
+    _check_array("score", score, (B, L, H, N), "float")
+    _check_array("k_table", k_table, (None, D), "float")
+    _check_array("v_table", v_table, (k_table.shape[0], D), "float")
+    if not isinstance(weighting, MergeWeighting):
+        raise TypeError(f"weighting must be a MergeWeighting, got {weighting!r}")
+    if N == 0:
+        return store
+    return _merge_tokens_jit(store, slot.astype(jnp.int32), k_table, v_table, score, lam, weighting=weighting,
+                             group_block=_check_pos_int("group_block", group_block), rows=rows.astype(jnp.int32))
 
 
 # ----------------------------------------------------------------------------------------------
