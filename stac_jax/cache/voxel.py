@@ -547,7 +547,50 @@ def _mix(za: jax.Array, a: jax.Array, wb: jax.Array, b: jax.Array) -> jax.Array:
     return (za[..., None] * a + wb[..., None] * b) / (za + wb)[..., None]
 
 
-def _merge_step(st: dict, km, vm, kn, sm, active, lam, weighting: MergeWeighting) -> dict:
+def _aggregate(Ek, Ev, Es, Enrm, Gk, Gv, Gz, Gn, Gs, Gnrm, Gval, weighting: MergeWeighting):
+    """Steps 3)-5) of Algorithm 1 for groups whose buffer is full ("..." = [A] groups, every one aggregating):
+    aggregate the buffer around its pivot, re-merge if G is full, insert the aggregate. Returns the new
+    (Gk, Gv, Gz, Gn, Gs, Gnrm, Gval)."""
+    G, E = Gval.shape[-1], Es.shape[-1]
+    neg_inf = jnp.float32(-jnp.inf)
+    iota_g = jax.lax.broadcasted_iota(jnp.int32, Gval.shape, Gval.ndim - 1)
+    iota_e = jax.lax.broadcasted_iota(jnp.int32, Es.shape, Es.ndim - 1)
+    # 3) the buffer (all E entries valid here) around its highest-scored pivot (first on ties)
+    oh_q = iota_e == _first_argmax(Es)[..., None]
+    kq = _pick(Ek, oh_q)
+    om = _weight(_cos(_dots(Ek, kq), Enrm, _pick(Enrm, oh_q)[..., None]), weighting)  # [..., E]
+    z_new = jnp.sum(om, axis=-1)
+    k_new = jnp.sum(om[..., None] * Ek, axis=-2) / z_new[..., None]
+    v_new = jnp.sum(om[..., None] * Ev, axis=-2) / z_new[..., None]
+    s_new = _pick(Es, oh_q)
+    # 4) full G: fold the lowest-Z representative l into its most similar other one p2
+    remerge = jnp.all(Gval, axis=-1)
+    oh_l = iota_g == _first_argmax(jnp.where(Gval, -Gz, neg_inf))[..., None]
+    kl, zl = _pick(Gk, oh_l), _pick(Gz, oh_l)
+    cos_l = jnp.where(Gval & ~oh_l, _cos(_dots(Gk, kl), Gnrm, _pick(Gnrm, oh_l)[..., None]), neg_inf)
+    cos_2 = jnp.max(cos_l, axis=-1)
+    oh_2 = iota_g == jnp.min(jnp.where(cos_l == cos_2[..., None], iota_g, G), axis=-1)[..., None]
+    w_hat = zl if weighting is MergeWeighting.UNIFORM else zl * jnp.exp(cos_2 - 1.0)
+    z2 = _pick(Gz, oh_2)
+    rk = _mix(z2, _pick(Gk, oh_2), w_hat, kl)
+    rv = _mix(z2, _pick(Gv, oh_2), w_hat, _pick(Gv, oh_l))
+    at_2 = oh_2 & remerge[..., None]
+    Gval = Gval & ~(oh_l & remerge[..., None])  # pop l
+    # 5) the aggregate goes into the lowest free slot
+    at_new = iota_g == _first_argmax((~Gval).astype(jnp.int32))[..., None]
+    up_k = jnp.where(at_2[..., None], rk[..., None, :], k_new[..., None, :])
+    up_v = jnp.where(at_2[..., None], rv[..., None, :], v_new[..., None, :])
+    at_up = at_2 | at_new
+    Gk = jnp.where(at_up[..., None], up_k, Gk)
+    Gv = jnp.where(at_up[..., None], up_v, Gv)
+    Gz = jnp.where(at_2, (z2 + w_hat)[..., None], jnp.where(at_new, z_new[..., None], Gz))
+    Gn = jnp.where(at_2, Gn + _pick(Gn, oh_l)[..., None], jnp.where(at_new, jnp.float32(E), Gn))
+    Gs = jnp.where(at_2, jnp.maximum(Gs, _pick(Gs, oh_l)[..., None]), jnp.where(at_new, s_new[..., None], Gs))
+    Gnrm = jnp.where(at_2, _norm(rk)[..., None], jnp.where(at_new, _norm(k_new)[..., None], Gnrm))
+    return Gk, Gv, Gz, Gn, Gs, Gnrm, Gval | at_new
+
+
+def _merge_step(st: dict, km, vm, kn, sm, active, lam, weighting: MergeWeighting, agg_parts: int = 8) -> dict:
     """Algorithm 1 for ONE incoming token per voxel group, vectorized over groups ("..." = [R, S]).
 
     st: the gathered block state, float32 / bool / int32: g_k, g_v [..., G, D], g_z, g_n, g_score, g_nrm
@@ -555,29 +598,39 @@ def _merge_step(st: dict, km, vm, kn, sm, active, lam, weighting: MergeWeighting
     buffer is a prefix of that length). km, vm [..., D] the incoming token, kn [...] its clamped key norm,
     sm [...] its score, active [...] bool (a token is there).
 
-    Written for few, large ops: every per-entry read is a one-hot select-and-sum (no gathers), the representative
-    table is rewritten once per step for the one-to-one merge and once more only when some group of the block
-    aggregates (`lax.cond`), and norms are carried instead of recomputed.
+    The work per group and step follows what the step does, not the G + E entries a group holds: the
+    D-wide entries are read and written one row at a time (a gather of the best representative, scatters of
+    the merged representative and of the appended buffer entry); only the cosines read all G keys. The
+    aggregation (steps 3-5, D-wide over E and G) runs only for the groups whose buffer fills on this step:
+    they are listed and processed ceil(groups / agg_parts) at a time (as many passes as needed: the cost follows
+    the groups that aggregate), each pass gathering their state, aggregating, and scattering it back.
     """
     Gk, Gv, Gz, Gn, Gs, Gnrm, Gval = (st[x] for x in ("g_k", "g_v", "g_z", "g_n", "g_score", "g_nrm", "g_valid"))
     Ek, Ev, Es, Enrm, e_len = (st[x] for x in ("e_k", "e_v", "e_score", "e_nrm", "e_len"))
     G, E = Gval.shape[-1], Es.shape[-1]
+    grp = Gval.shape[:-1]  # [R, S]
+    Q = math.prod(grp)
     neg_inf = jnp.float32(-jnp.inf)
     iota_g = jax.lax.broadcasted_iota(jnp.int32, Gval.shape, Gval.ndim - 1)
     iota_e = jax.lax.broadcasted_iota(jnp.int32, Es.shape, Es.ndim - 1)
+    qi = jnp.arange(Q, dtype=jnp.int32)
+    flat = lambda x: x.reshape((Q,) + x.shape[len(grp):])  # noqa: E731  [R, S, ...] -> [Q, ...]
 
     # 1) One-to-one merge into the most similar representative (cos >= lam; first max on ties).
     cos_g = jnp.where(Gval, _cos(_dots(Gk, km), Gnrm, kn[..., None]), neg_inf)  # [..., G]
     cos_p = jnp.max(cos_g, axis=-1)
-    oh_p = iota_g == jnp.min(jnp.where(cos_g == cos_p[..., None], iota_g, G), axis=-1)[..., None]
+    p = jnp.min(jnp.where(cos_g == cos_p[..., None], iota_g, G), axis=-1) % G  # [...]
+    oh_p = iota_g == p[..., None]
     do_merge = active & (cos_p >= lam)  # cos_p = -inf when G is empty
     at_p = oh_p & do_merge[..., None]
     w = _weight(cos_p, weighting)
     zp = _pick(Gz, oh_p)
-    mk = _mix(zp, _pick(Gk, oh_p), w, km)
-    mv = _mix(zp, _pick(Gv, oh_p), w, vm)
-    Gk = jnp.where(at_p[..., None], mk[..., None, :], Gk)
-    Gv = jnp.where(at_p[..., None], mv[..., None, :], Gv)
+    fp = flat(p)
+    mk = _mix(zp, flat(Gk)[qi, fp].reshape(km.shape), w, km)
+    mv = _mix(zp, flat(Gv)[qi, fp].reshape(vm.shape), w, vm)
+    dst_p = jnp.where(flat(do_merge), fp, G)  # out of range: no write
+    Gk = flat(Gk).at[qi, dst_p].set(flat(mk), mode="drop").reshape(Gk.shape)
+    Gv = flat(Gv).at[qi, dst_p].set(flat(mv), mode="drop").reshape(Gv.shape)
     Gz = jnp.where(at_p, (zp + w)[..., None], Gz)
     Gn = jnp.where(at_p, Gn + 1.0, Gn)
     Gs = jnp.where(at_p, jnp.maximum(Gs, sm[..., None]), Gs)
@@ -586,53 +639,31 @@ def _merge_step(st: dict, km, vm, kn, sm, active, lam, weighting: MergeWeighting
     # 2) Otherwise append to the buffer at position e_len.
     append = active & ~do_merge
     at_e = (iota_e == e_len[..., None]) & append[..., None]  # [..., E]
-    Ek = jnp.where(at_e[..., None], km[..., None, :], Ek)
-    Ev = jnp.where(at_e[..., None], vm[..., None, :], Ev)
+    dst_e = jnp.where(flat(append), flat(e_len), E)
+    Ek = flat(Ek).at[qi, dst_e].set(flat(km), mode="drop").reshape(Ek.shape)
+    Ev = flat(Ev).at[qi, dst_e].set(flat(vm), mode="drop").reshape(Ev.shape)
     Es = jnp.where(at_e, sm[..., None], Es)
     Enrm = jnp.where(at_e, kn[..., None], Enrm)
     do_agg = append & (e_len + 1 == E)
     e_len = jnp.where(do_agg, 0, e_len + append.astype(jnp.int32))
-    g_state = (Gk, Gv, Gz, Gn, Gs, Gnrm, Gval)
 
-    def aggregate(g_state):
-        """3)-5) for the groups whose buffer is full: aggregate, re-merge if G is full, insert."""
-        Gk, Gv, Gz, Gn, Gs, Gnrm, Gval = g_state
-        # 3) the buffer (all E entries valid here) around its highest-scored pivot (first on ties)
-        oh_q = iota_e == _first_argmax(Es)[..., None]
-        kq = _pick(Ek, oh_q)
-        om = _weight(_cos(_dots(Ek, kq), Enrm, _pick(Enrm, oh_q)[..., None]), weighting)  # [..., E]
-        z_new = jnp.sum(om, axis=-1)
-        k_new = jnp.sum(om[..., None] * Ek, axis=-2) / z_new[..., None]
-        v_new = jnp.sum(om[..., None] * Ev, axis=-2) / z_new[..., None]
-        s_new = _pick(Es, oh_q)
-        # 4) full G: fold the lowest-Z representative l into its most similar other one p2
-        remerge = do_agg & jnp.all(Gval, axis=-1)
-        oh_l = iota_g == _first_argmax(jnp.where(Gval, -Gz, neg_inf))[..., None]
-        kl, zl = _pick(Gk, oh_l), _pick(Gz, oh_l)
-        cos_l = jnp.where(Gval & ~oh_l, _cos(_dots(Gk, kl), Gnrm, _pick(Gnrm, oh_l)[..., None]), neg_inf)
-        cos_2 = jnp.max(cos_l, axis=-1)
-        oh_2 = iota_g == jnp.min(jnp.where(cos_l == cos_2[..., None], iota_g, G), axis=-1)[..., None]
-        w_hat = zl if weighting is MergeWeighting.UNIFORM else zl * jnp.exp(cos_2 - 1.0)
-        z2 = _pick(Gz, oh_2)
-        rk = _mix(z2, _pick(Gk, oh_2), w_hat, kl)
-        rv = _mix(z2, _pick(Gv, oh_2), w_hat, _pick(Gv, oh_l))
-        at_2 = oh_2 & remerge[..., None]
-        Gval = Gval & ~(oh_l & remerge[..., None])  # pop l
-        # 5) the aggregate goes into the lowest free slot
-        at_new = (iota_g == _first_argmax((~Gval).astype(jnp.int32))[..., None]) & do_agg[..., None]
-        up_k = jnp.where(at_2[..., None], rk[..., None, :], k_new[..., None, :])
-        up_v = jnp.where(at_2[..., None], rv[..., None, :], v_new[..., None, :])
-        at_up = at_2 | at_new
-        Gk = jnp.where(at_up[..., None], up_k, Gk)
-        Gv = jnp.where(at_up[..., None], up_v, Gv)
-        Gz = jnp.where(at_2, (z2 + w_hat)[..., None], jnp.where(at_new, z_new[..., None], Gz))
-        Gn = jnp.where(at_2, Gn + _pick(Gn, oh_l)[..., None], jnp.where(at_new, jnp.float32(E), Gn))
-        Gs = jnp.where(at_2, jnp.maximum(Gs, _pick(Gs, oh_l)[..., None]), jnp.where(at_new, s_new[..., None], Gs))
-        Gnrm = jnp.where(at_2, _norm(rk)[..., None], jnp.where(at_new, _norm(k_new)[..., None], Gnrm))
-        return Gk, Gv, Gz, Gn, Gs, Gnrm, Gval | at_new
+    # 3)-5) for the groups whose buffer is full, A at a time
+    A = -(-Q // agg_parts)
+    n_agg = jnp.sum(do_agg, dtype=jnp.int32)
+    todo = jnp.nonzero(flat(do_agg), size=Q, fill_value=Q)[0].astype(jnp.int32)  # aggregating groups first
+    todo = jnp.concatenate([todo, jnp.full((A,), Q, jnp.int32)])
+    e_state = tuple(flat(x) for x in (Ek, Ev, Es, Enrm))
 
-    g_state = jax.lax.cond(jnp.any(do_agg), aggregate, lambda g: g, g_state)
-    Gk, Gv, Gz, Gn, Gs, Gnrm, Gval = g_state
+    def agg_pass(carry):
+        i, g = carry
+        idx = jax.lax.dynamic_slice_in_dim(todo, i * A, A)  # [A], Q = padding
+        src = jnp.minimum(idx, Q - 1)
+        out = _aggregate(*(x[src] for x in e_state), *(x[src] for x in g), weighting=weighting)
+        return i + 1, tuple(x.at[idx].set(y, mode="drop") for x, y in zip(g, out))
+
+    g_flat = tuple(flat(x) for x in (Gk, Gv, Gz, Gn, Gs, Gnrm, Gval))
+    _, g_flat = jax.lax.while_loop(lambda c: c[0] * A < n_agg, agg_pass, (jnp.zeros((), jnp.int32), g_flat))
+    Gk, Gv, Gz, Gn, Gs, Gnrm, Gval = (x.reshape(grp + x.shape[1:]) for x in g_flat)
     return dict(g_k=Gk, g_v=Gv, g_z=Gz, g_n=Gn, g_score=Gs, g_nrm=Gnrm, g_valid=Gval,
                 e_k=Ek, e_v=Ev, e_score=Es, e_nrm=Enrm, e_len=e_len)
 
@@ -676,7 +707,8 @@ def _geometric_blocks(n_groups: int, cap: int) -> list[tuple[int, int]]:
     return blocks
 
 
-def _merge_tokens_impl(store: VoxelStore, slot, k, v, score, lam, weighting: MergeWeighting, group_block: int):
+def _merge_tokens_impl(store: VoxelStore, slot, k, v, score, lam, weighting: MergeWeighting, group_block: int,
+                       rows=None):
     TRACE_COUNTS["merge_tokens"] += 1
     L, H, V, G, E, D = store_dims(store)
     B, N = slot.shape[0], slot.shape[-1]
@@ -685,12 +717,15 @@ def _merge_tokens_impl(store: VoxelStore, slot, k, v, score, lam, weighting: Mer
     s_idx, g_start, g_count, g_slot = _group_tokens(slot.reshape(R, N), V, Ng)
     row_base = jnp.arange(R, dtype=jnp.int32)[:, None] * V  # flat store rows: r*V + slot
     tok_base = jnp.arange(R, dtype=jnp.int32)[:, None] * N  # flat token rows: r*N + position
-    # The tokens in (slot, index) order, once: rank r of the group starting at `start` is position start + r.
+    # Rank r of the group starting at `start` is sorted position start + r, i.e. flat token row order[...]: the
+    # loop reads its tokens' rows straight from k / v (no sorted copy of the tokens).
     order = (tok_base + s_idx).reshape(R * N)
-    k32 = k.astype(jnp.float32).reshape(R * N, D)[order]
-    v32 = v.astype(jnp.float32).reshape(R * N, D)[order]
+    if rows is None:  # k, v [B, L, H, N, D]
+        kf, vf = k.reshape(R * N, D), v.reshape(R * N, D)
+    else:  # k, v are tables [T, D] and rows [R, N] the table row of each token
+        kf, vf = k, v
+        order_rows = rows.reshape(R * N)[order]
     s32 = score.astype(jnp.float32).reshape(R * N)[order]
-    kn32 = _norm(k32)  # [R*N] clamped key norms
     lam = jnp.asarray(lam, jnp.float32)
     fields = {name: getattr(store, name).reshape((R * V,) + getattr(store, name).shape[4:])
               for name in _MERGE_FIELDS}  # [R*V, G|E, (D)]
@@ -712,8 +747,11 @@ def _merge_tokens_impl(store: VoxelStore, slot, k, v, score, lam, weighting: Mer
         def body(carry):
             r, st = carry
             active = r < count  # [R, S]
-            tok = tok_base + jnp.minimum(start + r, N - 1)  # [R, S] flat token rows
-            return r + 1, _merge_step(st, k32[tok], v32[tok], kn32[tok], s32[tok], active, lam, weighting)
+            tok = tok_base + jnp.minimum(start + r, N - 1)  # [R, S] flat sorted positions
+            src = (order if rows is None else order_rows)[tok]  # [R, S] flat token rows
+            km = kf[src].astype(jnp.float32)
+            return r + 1, _merge_step(st, km, vf[src].astype(jnp.float32), _norm(km), s32[tok], active, lam,
+                                      weighting)
 
         max_count = jnp.max(count)
         _, state = jax.lax.while_loop(lambda c: c[0] < max_count, body, (jnp.zeros((), jnp.int32), state))
@@ -802,11 +840,13 @@ def merge_tokens(
     that small gathered block, and the state is scattered back ONCE (distinct voxels, so no
     write conflicts). The sum over blocks of size x trip count is at most about 5x the number of
     tokens merged, so one voxel receiving every token costs about what spreading them does.
-    The loop body (`_merge_step`) is written for few, large ops: the tokens are put in (slot,
-    index) order once per call, key norms are computed once (tokens) or carried (entries), every
-    per-entry read is an exact one-hot select-and-sum, G is rewritten once per step for the
-    one-to-one merge, and the aggregation / re-merge / insertion runs (under `lax.cond`) only on
-    the steps where some group of the block fills its buffer. The processing order is the one above
+    The loop body (`_merge_step`) does per group what the step needs, not what the group holds: each
+    step reads its tokens' rows straight from k / v (through the sort order; no sorted copy), its key
+    norm once, carries the entries' norms, reads all G keys only for the cosines, gathers the chosen
+    representative and scatters ONE D-row (the merged representative or the appended buffer entry);
+    the aggregation / re-merge / insertion (D-wide over E and G) runs only for the groups whose buffer
+    fills on that step, listed and processed in passes of 1/8 of the block (as many as needed).
+    The processing order is the one above
     (unchanged), so the result is Algorithm 1's, equal to the sequential reference.
     Not donated: jit the caller with the store donated.
     """
@@ -832,6 +872,32 @@ def merge_tokens(
     out = _merge_tokens_jit(_add_batch(store), *(x[None] for x in args), lam, weighting=weighting,
                             group_block=group_block)
     return _drop_batch(out)
+
+
+def merge_token_rows(store: VoxelStore, slot: jax.Array, k_table: jax.Array, v_table: jax.Array, rows: jax.Array,
+                     score: jax.Array, *, lam=0.8, weighting: MergeWeighting = MergeWeighting.COSINE_EXP,
+                     group_block: int = 64) -> VoxelStore:
+    """`merge_tokens` on a batched store with the tokens' keys / values read from tables: token (b, l, h, n) is
+    row rows[b, l, h, n] of k_table / v_table [T, D] (e.g. a KV cache's slots, so that the evicted tokens are
+    never copied out of it). slot, rows, score [B, L, H, N]. Same result as `merge_tokens` with
+    k = k_table[rows], v = v_table[rows]. For jitted callers (no host checks of the row values)."""
+    check_store(store)
+    if not _is_batched(store):
+        raise ValueError("merge_token_rows takes a batched store (leading B axis)")
+    L, H, V, G, E, D = store_dims(store)
+    B = store.n_used.shape[0]
+    _check_array("slot", slot, (B, L, H, None), "int")
+    N = slot.shape[-1]
+    _check_array("rows", rows, (B, L, H, N), "int")
+    _check_array("score", score, (B, L, H, N), "float")
+    _check_array("k_table", k_table, (None, D), "float")
+    _check_array("v_table", v_table, (k_table.shape[0], D), "float")
+    if not isinstance(weighting, MergeWeighting):
+        raise TypeError(f"weighting must be a MergeWeighting, got {weighting!r}")
+    if N == 0:
+        return store
+    return _merge_tokens_jit(store, slot.astype(jnp.int32), k_table, v_table, score, lam, weighting=weighting,
+                             group_block=_check_pos_int("group_block", group_block), rows=rows.astype(jnp.int32))
 
 
 # ----------------------------------------------------------------------------------------------
