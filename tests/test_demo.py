@@ -3,7 +3,8 @@
 * The bundled checkpoint is the `small` architecture at 112 px, fits the repository, says how it was trained,
   and on a held-out sequence that is not the sample (seed `OTHER_SEED`) beats the same architecture freshly
   initialised (`init_params(config, 0)`: the trained run's own step-0 weights) by a margin in depth AbsRel,
-  δ<1.25 and point Acc (one test) and in ATE (another: the 650-step model of 2026-12-15 fails it).
+  δ<1.25 and point Acc (one test), in rotation and in ATE (the 650-step model of 2026-12-15 failed the
+  ATE test; the 2700-step model of 2026-12-18 passes it).
 * The sample and its ground truth are what `python -m stac_jax.sample frames` renders (not stale), from a
   held-out seed.
 * The error `reconstruct` reports is the evaluation code's on the frames it wrote (with --stride, so the
@@ -96,13 +97,10 @@ def test_the_shipped_model_beats_its_initialisation_in_depth_and_points(held_out
 
 
 def test_the_shipped_model_beats_its_initialisation_in_camera_rotation(held_out_scores):
-    trained, fresh = held_out_scores  # what the camera head did learn (16 vs 33 degrees per frame, measured)
+    trained, fresh = held_out_scores  # the random initialisation is worse than predicting no rotation
     assert trained["camera"]["rpe_rot_deg"] < 0.75 * fresh["camera"]["rpe_rot_deg"]
 
 
-@pytest.mark.xfail(strict=True, reason="issue 8: the shipped 650-step model has not learnt camera translation "
-                   "(held-out ATE 1.56 m vs 1.58 m at its initialisation; no motion: 1.78 m). Strict: a model "
-                   "that passes this turns the xfail into a failure, so this marker must then be removed.")
 def test_the_shipped_model_beats_its_initialisation_in_camera_trajectory(held_out_scores):
     trained, fresh = held_out_scores
     assert trained["camera"]["ate_m"] < 0.9 * fresh["camera"]["ate_m"]

@@ -1,8 +1,10 @@
 """`CausalVGGT(..., frame_valid=...)`: padding frames change nothing for the valid frames (COMMON interface 3).
 
 A chunk of 4 frames whose last 2 are invalid must give, for its first 2 frames, the outputs, keys and column sums
-of a chunk made of those 2 frames alone, against a non-empty cache. Tolerance: float32 max abs error <= 1e-5
-(only the summation order of masked-out zeros differs; measured ~1e-6).
+of a chunk made of those 2 frames alone, against a non-empty cache. Tolerance: float32 max abs error <= 1e-5,
+times the field's largest magnitude where that exceeds 1 (only the summation order of masked-out zeros differs;
+measured ~1e-6 relative; the random model's world points reach magnitudes above 1, where 1e-5 absolute is a few
+float32 ulps: on the 2026-12-18 machine they differed by 1.14e-5).
 """
 from __future__ import annotations
 
@@ -59,7 +61,8 @@ def test_invalid_frames_are_masked_out(s3r_model, s3r_ref, camera):
     for field in ("depth", "depth_conf", "world_points", "world_points_conf", "pose_enc"):
         got, want = getattr(padded, field)[:, :2], getattr(short, field)
         assert np.isfinite(getattr(padded, field)).all(), field
-        assert np.abs(got - want).max() <= TOL, (field, np.abs(got - want).max())
+        tol = TOL * max(1.0, float(np.abs(want).max()))  # 1e-5 relative to the field's largest magnitude
+        assert np.abs(got - want).max() <= tol, (field, np.abs(got - want).max(), np.abs(want).max())
     for field in ("agg_k", "agg_v"):
         got, want = getattr(padded, field)[:, :, : 2 * p], getattr(short, field)
         assert np.abs(got - want).max() <= TOL, field
