@@ -111,8 +111,9 @@ def test_the_sample_is_what_the_script_renders_from_a_held_out_seed():
     images, seq = render_sample()
     files = list_images(DEMO_FRAMES)
     assert [os.path.basename(f) for f in files] == [f"frame_{i:03d}.png" for i in range(SAMPLE_FRAMES)]
-    for f, img in zip(files, images):
-        np.testing.assert_array_equal(np.asarray(Image.open(f).convert("RGB")), img, err_msg=f)
+    for f, img in zip(files, images):  # uint8 rounding of a float render may flip a level on another CPU
+        diff = np.abs(np.asarray(Image.open(f).convert("RGB")).astype(int) - img.astype(int))
+        assert diff.max() <= 1 and (diff > 0).mean() < 1e-3, (f, int(diff.max()), float((diff > 0).mean()))
     gt = load_ground_truth(GT_FILE)
     assert gt.meta["seed"] == SAMPLE_SEED and gt.meta["split"] == "held_out"
     assert gt.names == tuple(os.path.basename(f) for f in files)
