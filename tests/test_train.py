@@ -131,11 +131,42 @@ def test_regression_loss_matches_plain_reference():
     want = _reference_regression(pred, gt, mask, conf)
     for k in want:
         np.testing.assert_allclose(float(got[k]), want[k], rtol=1e-5, err_msg=k)
-    cam = jax.jit(functools.partial(losses.camera_loss, cfg=losses.LossConfig()))(
-        jnp.asarray(pred[..., :3].reshape(2, -1, 9)), jnp.asarray(gt[..., :3].reshape(2, -1, 9)))
-    d = np.abs(pred[..., :3].reshape(2, -1, 9) - gt[..., :3].reshape(2, -1, 9))
-    np.testing.assert_allclose(float(cam["camera"]), d[..., :3].mean() + d[..., 3:7].mean() + 0.5 * d[..., 7:].mean(),
+
+
+def _reference_camera(iters, gt, decay=0.6, focal=0.5):
+    """Plain loops: VGGT's per-iteration L1 pose loss, FoV on the raw value."""
+    total = 0.0
+    n_it = len(iters)
+    for k, raw in enumerate(iters):
+        t = np.abs(raw[..., :3] - gt[..., :3]).mean()
+        r = np.abs(raw[..., 3:7] - gt[..., 3:7]).mean()
+        f = np.abs(raw[..., 7:] - gt[..., 7:]).mean()
+        total += decay ** (n_it - 1 - k) * (t + r + focal * f)
+    return total
+
+
+def test_camera_loss_matches_plain_reference_and_revives_a_dead_fov():
+    rng = np.random.default_rng(3)
+    iters = rng.normal(size=(4, 2, 5, 9))  # [It, B, S, 9], FoV outputs of either sign
+    gt = rng.normal(size=(2, 5, 9))
+    gt[..., 7:] = np.abs(gt[..., 7:]) + 0.5
+    loss = jax.jit(functools.partial(losses.camera_loss, cfg=losses.LossConfig()))
+    got = loss(jnp.asarray(iters, jnp.float32), jnp.asarray(gt, jnp.float32))
+    np.testing.assert_allclose(float(got["camera"]), _reference_camera(iters, gt), rtol=1e-5)
+    last = np.concatenate([iters[-1][..., :7], np.maximum(iters[-1][..., 7:], 0)], -1)  # what the model outputs
+    np.testing.assert_allclose(float(got["FL"]), np.abs(last[..., 7:] - gt[..., 7:]).mean(), rtol=1e-5)
+    # decay 0 and the activated FoV: the last iteration only, as the loss was before
+    old = losses.LossConfig(iteration_decay=0.0, fov_on_raw=False)
+    d = np.abs(last - gt)
+    np.testing.assert_allclose(float(losses.camera_loss(jnp.asarray(iters, jnp.float32), jnp.asarray(gt), old)
+                                     ["camera"]), d[..., :3].mean() + d[..., 3:7].mean() + 0.5 * d[..., 7:].mean(),
                                rtol=1e-5)
+    # a FoV output below zero: through the ReLU no gradient reaches it; on the raw value it is pulled up
+    dead = jnp.asarray(iters, jnp.float32).at[..., 7:].set(-0.3)
+    for cfg, alive in ((old, False), (losses.LossConfig(), True)):
+        grad = jax.grad(lambda x: losses.camera_loss(x, jnp.asarray(gt, jnp.float32), cfg)["camera"])(dead)
+        assert (np.asarray(grad[-1, ..., 7:]) < 0).all() == alive  # descent raises the FoV
+        assert np.any(np.asarray(grad[-1, ..., 7:]) != 0) == alive
 
 
 def test_exact_zero_residual_has_a_finite_gradient():
@@ -260,3 +291,20 @@ def test_killed_run_resumes_to_the_uninterrupted_result(tmp_path):
     out = _forward(2)(b.params, jnp.asarray(frames))
     assert all(np.isfinite(v).all() for v in streamed.values())
     np.testing.assert_allclose(np.asarray(out.depth)[0], streamed["depth"], rtol=2e-4, atol=2e-4)
+
+
+def test_init_from_starts_at_the_checkpoints_params_and_refuses_another_model(tmp_path):
+    first = train(CFG, tmp_path / "first", log=lambda m: None)
+    tuned_cfg = TrainConfig(**{**CFG.__dict__, "steps": 1, "init_from": str(first.final),
+                               "data": DataConfig(**{**CFG.data.__dict__, "seed": 100})})
+    params, _ = fresh_state(tuned_cfg)
+    for x, y in zip(jax.tree.leaves(params), jax.tree.leaves(stac_jax.load(first.final).params)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    tuned = train(tuned_cfg, tmp_path / "tuned", log=lambda m: None)
+    fresh = train(TrainConfig(**{**tuned_cfg.__dict__, "init_from": None}), tmp_path / "fresh", log=lambda m: None)
+    assert tuned.log[0]["objective"] < fresh.log[0]["objective"]  # the trained start is better than a fresh one
+    assert train_step_for(tuned_cfg)[1]._cache_size() == 1  # one compiled step for both starts
+    other = TrainConfig(**{**tuned_cfg.__dict__, "data": DataConfig(**{**CFG.data.__dict__, "height": 42,
+                                                                         "width": 42})})
+    with pytest.raises(ValueError, match="differs"):
+        fresh_state(other)

@@ -22,6 +22,7 @@ class CameraOut(NamedTuple):
     pose_enc: jnp.ndarray  # [B, S, 9] activated pose encoding of the last iteration
     k: jnp.ndarray  # [It, Lc, B, S, Hc, Dc] the chunk's keys per iteration and layer
     v: jnp.ndarray
+    pose_iters: jnp.ndarray  # [It, B, S, 9] pre-activation encoding after each iteration (the training loss's)
 
 
 def activate_pose(pred):
@@ -63,7 +64,7 @@ class CameraHead(nn.Module):
 
         t = layer_norm(1e-5, "token_norm")(cam_tokens.astype(F32))
         pred = None
-        all_k, all_v = [], []
+        all_k, all_v, preds = [], [], []
         for it in range(self.iterations):
             inp = embed_pose(jnp.broadcast_to(empty, (b, s, 9)) if it == 0 else pred)
             shift, scale, gate = jnp.split(modulation(nn.silu(inp)), 3, axis=-1)
@@ -86,6 +87,7 @@ class CameraHead(nn.Module):
             all_v.append(it_v)
             delta = pose_branch(trunk_norm(x))
             pred = delta if pred is None else pred + delta
+            preds.append(pred)
         k = jnp.stack([jnp.stack(ks) for ks in all_k])  # [It, Lc, B, S, Hc, Dc]
         v = jnp.stack([jnp.stack(vs) for vs in all_v])
-        return CameraOut(activate_pose(pred), k, v)
+        return CameraOut(activate_pose(pred), k, v, jnp.stack(preds))

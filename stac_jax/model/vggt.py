@@ -32,6 +32,7 @@ class ModelOut(NamedTuple):
     cam_k: jnp.ndarray  # [It, Lc, B, S, Hc, Dc]
     cam_v: jnp.ndarray
     layers: list | None  # aggregator layer outputs [B, S, P, 2C], when asked
+    pose_iters: jnp.ndarray | None = None  # [It, B, S, 9] pre-activation pose after each camera iteration
 
 
 class CausalVGGT(nn.Module):
@@ -72,7 +73,8 @@ class CausalVGGT(nn.Module):
         dep, dep_conf = self.depth_head(layers, hh, ww)
         shp = (b, s, hh, ww)
         return ModelOut(dep.reshape(shp), dep_conf.reshape(shp), pts.reshape(shp + (3,)), pts_conf.reshape(shp),
-                        cam.pose_enc, agg.k, agg.v, agg.colsum, cam.k, cam.v, layers if return_layers else None)
+                        cam.pose_enc, agg.k, agg.v, agg.colsum, cam.k, cam.v, layers if return_layers else None,
+                        cam.pose_iters)
 
 
 def encoder_tokens(params, cfg: ModelConfig, images):

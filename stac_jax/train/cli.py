@@ -40,6 +40,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scale-from", default="first", choices=list(SCALE_FROM),
                    help="normalisation unit: mean point distance of the first frame (causal) or of all frames (VGGT)")
     p.add_argument("--init-seed", type=int, default=0)
+    p.add_argument("--init-from", default=None, metavar="CHECKPOINT",
+                   help="start from this stac_jax checkpoint's params (fine-tuning; fresh optimiser state)")
     p.add_argument("--checkpoint-every", type=int, default=50)
     p.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
                    help="checkpoint and stop after this long (resume later with --resume)")
@@ -56,7 +58,7 @@ def main(argv=None) -> int:
                                           max_step_deg=args.max_step_deg),
                           optim=OptimConfig(lr=args.lr, warmup_steps=args.warmup), steps=args.steps,
                           chunk=args.chunk, dtype=args.dtype, remat=args.remat, forward=args.forward,
-                          init_seed=args.init_seed,
+                          init_seed=args.init_seed, init_from=args.init_from,
                           checkpoint_every=args.checkpoint_every)
         result = train(cfg, args.out, resume=args.resume, time_limit_s=args.time_limit)
     except (ValueError, FileExistsError, FloatingPointError) as e:

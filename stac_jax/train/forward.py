@@ -36,6 +36,7 @@ class SequenceOut(NamedTuple):
     world_points: jnp.ndarray  # [B, S, H, W, 3]
     world_points_conf: jnp.ndarray  # [B, S, H, W]
     pose_enc: jnp.ndarray  # [B, S, 9]
+    pose_iters: jnp.ndarray  # [It, B, S, 9] pre-activation pose after each camera iteration (losses.camera_loss)
 
 
 def _empty_contexts(cfg: ModelConfig, b: int, s: int, p: int, dtype):
@@ -81,7 +82,8 @@ def causal_forward(model: CausalVGGT, params, images, chunk: int = 1, remat: boo
         agg0, cam0 = _empty_contexts(cfg, b, 0, p, model.dtype)  # nothing before the sequence
         is_first = jnp.broadcast_to(jnp.arange(s) == 0, (b, s))
         out = model.apply({"params": params}, images, is_first, agg0, cam0, causal_block=chunk)
-        return SequenceOut(out.depth, out.depth_conf, out.world_points, out.world_points_conf, out.pose_enc)
+        return SequenceOut(out.depth, out.depth_conf, out.world_points, out.world_points_conf, out.pose_enc,
+                           out.pose_iters)
     n = s // chunk
     agg0, cam0 = _empty_contexts(cfg, b, s, p, model.dtype)
     chunks = jnp.moveaxis(images.reshape(b, n, chunk, hh, ww, 3), 1, 0)  # [n, B, T, H, W, 3]
@@ -93,7 +95,8 @@ def causal_forward(model: CausalVGGT, params, images, chunk: int = 1, remat: boo
         out = model.apply({"params": params}, imgs, is_first, agg, cam)
         agg = _write(agg, out.agg_k, out.agg_v, i * chunk * p, axis=2, bias_axis=3)
         cam = _write(cam, out.cam_k, out.cam_v, i * chunk, axis=3, bias_axis=2)
-        preds = SequenceOut(out.depth, out.depth_conf, out.world_points, out.world_points_conf, out.pose_enc)
+        preds = SequenceOut(out.depth, out.depth_conf, out.world_points, out.world_points_conf, out.pose_enc,
+                            jnp.moveaxis(out.pose_iters, 0, 2))  # [B, T, It, 9] so every field is [B, T, ...]
         return (agg, cam), preds
 
     if remat:
@@ -104,4 +107,5 @@ def causal_forward(model: CausalVGGT, params, images, chunk: int = 1, remat: boo
         x = jnp.moveaxis(x, 0, 1)
         return x.reshape((b, s) + x.shape[3:])
 
-    return SequenceOut(*(merge(x) for x in preds))
+    merged = SequenceOut(*(merge(x) for x in preds))
+    return merged._replace(pose_iters=jnp.moveaxis(merged.pose_iters, 2, 0))  # [It, B, S, 9]

@@ -51,6 +51,7 @@ class TrainConfig:
     remat: bool = False
     forward: str = "masked"  # the causal forward's method (train/forward.py): "masked" one pass, or "scan"
     init_seed: int = 0
+    init_from: str | None = None  # a stac_jax checkpoint whose params start the run (fine-tuning); None: init_seed
     checkpoint_every: int = 50
     keep: int = 2
 
@@ -120,7 +121,7 @@ _STEP_CACHE: dict = {}  # compiled train steps shared by runs of the same config
 
 def train_step_for(cfg: TrainConfig):
     """(optimizer, jitted step) for a config; runs differing only in bookkeeping share one compiled step."""
-    key = dataclasses.replace(cfg, init_seed=0, checkpoint_every=1, keep=1)
+    key = dataclasses.replace(cfg, init_seed=0, init_from=None, checkpoint_every=1, keep=1)
     if key not in _STEP_CACHE:
         optimizer = make_optimizer(cfg.optim, cfg.steps)
         _STEP_CACHE[key] = (optimizer, make_train_step(cfg, optimizer))
@@ -131,8 +132,17 @@ def fresh_state(cfg: TrainConfig):
     """(params, optimiser state) at step 0, committed to the default device like restored ones, so fresh and
     resumed runs share one compiled step (uncommitted arrays would compile it a second time)."""
     optimizer, _ = train_step_for(cfg)
-    params = init_params(cfg.model, cfg.init_seed)
+    params = init_params(cfg.model, cfg.init_seed) if cfg.init_from is None else _params_from(cfg)
     return jax.device_put((params, optimizer.init(params)), jax.devices()[0])
+
+
+def _params_from(cfg: TrainConfig):
+    """The params of the checkpoint `cfg.init_from`, which must hold this run's model configuration."""
+    model = ckpt.load(cfg.init_from)
+    if model.config != cfg.model:
+        diff = sorted(k for k, v in dataclasses.asdict(cfg.model).items() if dataclasses.asdict(model.config)[k] != v)
+        raise ValueError(f"--init-from {cfg.init_from}: its model differs from this run's in {diff}")
+    return jax.tree.map(jnp.asarray, model.params)
 
 
 def make_train_step(cfg: TrainConfig, optimizer):

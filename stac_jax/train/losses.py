@@ -8,8 +8,11 @@ For a prediction x with confidence c (> 1, the heads' 1 + exp) against ground tr
     grad term   mean over 4 scales (stride 2^k) of Σ(γ·|∂(x − y)|·c − α·log c) / #valid
                 (finite differences of the masked residual along x and y, clamped at 100)
 
-Camera: |t − t̂|₁ (clamped at 100), |q − q̂|₁, ½·|fov − fov̂|₁, means over frames, on the final refinement
-iteration (the model returns only that one). Weights (VGGT's training config): camera 5, depth 1, points 1,
+Camera: |t − t̂|₁ (clamped at 100), |q − q̂|₁, ½·|fov − fov̂|₁, means over frames, after every refinement
+iteration k of It, weighted decay^(It−1−k) as VGGT does (decay 0: the last iteration only). The FoV term reads the
+pre-activation value (`fov_on_raw`): the head's ReLU (kept, for upstream parity) passes no gradient below zero,
+and a FoV output pushed negative once stayed dead for the whole 2700-step run; on the raw value the loss equals
+the activated one wherever the output is positive and pulls a negative one back. Weights (VGGT's training config): camera 5, depth 1, points 1,
 γ = 1, α = 0.2. Ground truth is normalised in `data.py` (first camera frame, mean point distance 1).
 
 Shape letters: `B` batch, `S` frames, `H`, `W` rows/cols, `N` = B·S.
@@ -19,6 +22,8 @@ from __future__ import annotations
 import dataclasses
 
 import jax.numpy as jnp
+
+from stac_jax.model.camera_head import activate_pose
 
 F32 = jnp.float32
 CLAMP = 100.0
@@ -33,6 +38,8 @@ class LossConfig:
     alpha: float = 0.2  # weight of the −log c regulariser
     grad_scales: int = 4
     focal_weight: float = 0.5
+    iteration_decay: float = 0.6  # camera loss weight decay^(It-1-k) of iteration k (0: last iteration only)
+    fov_on_raw: bool = True  # FoV loss on the pre-activation value (gradient below the ReLU's zero)
 
 
 def _masked_mean(x, mask):
@@ -75,12 +82,23 @@ def regression_loss(pred, gt, mask, conf, cfg: LossConfig) -> dict:
     return {"conf": _masked_mean(conf_term, mask), "reg": _masked_mean(err, mask), "grad": grad / cfg.grad_scales}
 
 
-def camera_loss(pred_pose, gt_pose, cfg: LossConfig) -> dict:
-    """pred_pose, gt_pose [B, S, 9] -> {'T', 'R', 'FL', 'camera'}."""
-    lt = jnp.mean(jnp.minimum(jnp.abs(pred_pose[..., :3] - gt_pose[..., :3]), CLAMP))
-    lr = jnp.mean(jnp.abs(pred_pose[..., 3:7] - gt_pose[..., 3:7]))
-    lf = jnp.mean(jnp.abs(pred_pose[..., 7:] - gt_pose[..., 7:]))
-    return {"T": lt, "R": lr, "FL": lf, "camera": lt + lr + cfg.focal_weight * lf}
+def camera_loss(pose_iters, gt_pose, cfg: LossConfig) -> dict:
+    """pose_iters [It, B, S, 9] pre-activation pose after each iteration, gt_pose [B, S, 9] ->
+    {'T', 'R', 'FL'} of the last iteration (activated, as the model outputs it) and 'camera' (the weighted sum)."""
+    iterations = pose_iters.shape[0]
+    total, last = 0.0, None
+    for k in range(iterations):
+        weight = 1.0 if k == iterations - 1 else cfg.iteration_decay ** (iterations - 1 - k)
+        if weight == 0.0:
+            continue
+        act = activate_pose(pose_iters[k])
+        fov = pose_iters[k][..., 7:] if cfg.fov_on_raw else act[..., 7:]
+        lt = jnp.mean(jnp.minimum(jnp.abs(act[..., :3] - gt_pose[..., :3]), CLAMP))
+        lr = jnp.mean(jnp.abs(act[..., 3:7] - gt_pose[..., 3:7]))
+        lf = jnp.mean(jnp.abs(fov - gt_pose[..., 7:]))
+        total = total + weight * (lt + lr + cfg.focal_weight * lf)
+        last = (lt, lr, jnp.mean(jnp.abs(act[..., 7:] - gt_pose[..., 7:])))
+    return {"T": last[0], "R": last[1], "FL": last[2], "camera": total}
 
 
 def total_loss(out, batch, cfg: LossConfig) -> tuple[jnp.ndarray, dict]:
@@ -92,7 +110,7 @@ def total_loss(out, batch, cfg: LossConfig) -> tuple[jnp.ndarray, dict]:
                           out.depth_conf.reshape(n, h, w), cfg)
     pts = regression_loss(out.world_points.reshape(n, h, w, 3), batch.world_points.reshape(n, h, w, 3), mask,
                           out.world_points_conf.reshape(n, h, w), cfg)
-    cam = camera_loss(out.pose_enc, batch.pose_enc, cfg)
+    cam = camera_loss(out.pose_iters, batch.pose_enc, cfg)
     objective = (cfg.camera_weight * cam["camera"]
                  + cfg.depth_weight * (dep["conf"] + dep["reg"] + dep["grad"])
                  + cfg.point_weight * (pts["conf"] + pts["reg"] + pts["grad"]))
