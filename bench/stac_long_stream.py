@@ -1,7 +1,7 @@
 """Long STAC streams: 10,000 frames of the bundled tiny model, and a 300-frame room orbit at 518×392.
 
     python bench/stac_long_stream.py tiny  [--frames 10000] [--max-voxels 32] [--every 100]
-    python bench/stac_long_stream.py orbit [--frames 300] [--layers 1] [--max-voxels 0]
+    python bench/stac_long_stream.py orbit [--frames 300] [--lap 300] [--layers 1] [--max-voxels 0] [--out JSON]
 
 `tiny`: the bundled tiny model (random weights) on CPU through `stac_jax.Session`, frames cycling through the
 bundled samples with a drift (a camera that revisits), a deliberately small voxel table so the full-store policy
@@ -9,7 +9,7 @@ bundled samples with a drift (a camera that revisits), a deliberately small voxe
 prints the evicted voxel / dropped token counts.
 
 `orbit`: `StacPolicy.update` alone on synthetic outputs (random keys, uniform column sums, world points of a camera
-orbiting inside a 3×3×3 room, one lap per `--frames`; see bench/stac_update.py) at 518×392, chunk 4, bf16. The
+orbiting inside a 3×3×3 room, one lap per `--lap` frames (default `--frames`: one lap); see bench/stac_update.py) at 518×392, chunk 4, bf16. The
 table logic (voxels, eviction, dropping) does not depend on the depth, so `--layers 1` runs it quickly with the
 voxel capacity V that the DEFAULT budget (`StacOptions.store_budget_bytes`) buys at the released size (L=24, bf16)
 unless `--max-voxels` is given. Prints active voxels, kv_bytes_total, evicted voxels and dropped tokens per step.
@@ -98,14 +98,14 @@ def run_orbit(args):
                         CameraCacheMode.PER_ITERATION, dtype)
     h, w, chunk = 392, 518, 4
     shape = StreamShape(1, chunk, h, w)
-    cache = jax.tree.map(lambda x: jnp.array(x, copy=True), policy.init(shape))
+    cache = jax.jit(lambda: policy.init(shape))()  # distinct buffers (donatable) without a second copy
     step = jax.jit(lambda c, o, fi: policy.update(c, o, fi, jnp.ones(fi.shape, bool), shape), donate_argnums=(0,))
     entry_released = released.depth * released.num_heads * released.head_dim * 2 * jnp.dtype(dtype).itemsize
     rows = []
     key = jax.random.PRNGKey(0)
     for i in range(args.frames // chunk):
         key, sub = jax.random.split(key)
-        out = synth_out(cfg, cache, i * chunk, chunk, h, w, "room", args.frames, 0.05, 1, dtype, sub)
+        out = synth_out(cfg, cache, i * chunk, chunk, h, w, "room", args.lap, 0.05, 1, dtype, sub)
         fi = jnp.arange(i * chunk, (i + 1) * chunk, dtype=jnp.int32)[None]
         cache, stats = step(cache, out, fi)
         s = {k: int(np.asarray(x)[0]) for k, x in stats.items()}
@@ -116,9 +116,9 @@ def run_orbit(args):
         print(f"frames {(i + 1) * chunk:4d}  voxels {s['active_voxels']:6d}  evicted {s['evicted_voxels']:7d}  "
               f"dropped {s['dropped_tokens']:7d}  voxel entries/(l,h) {per_lh:8.0f}  "
               f"(released bf16 store {s['voxel_bytes_released'] / 1e9:5.2f} GB)", flush=True)
-    res = dict(frames=args.frames, layers=args.layers, voxel_slots=v, default_voxel_slots=v_default,
+    res = dict(frames=args.frames, lap=args.lap, layers=args.layers, voxel_slots=v, default_voxel_slots=v_default,
                default_budget_bytes=default.store_budget_bytes, series=rows)
-    write_json(os.path.join(ROOT, "bench", "out", "stac_long_stream_orbit.json"), res)
+    write_json(args.out or os.path.join(ROOT, "bench", "out", "stac_long_stream_orbit.json"), res)
 
 
 def main():
@@ -128,6 +128,8 @@ def main():
     ap.add_argument("--max-voxels", type=int, default=None)
     ap.add_argument("--every", type=int, default=100)
     ap.add_argument("--layers", type=int, default=1)
+    ap.add_argument("--out", default=None, help="orbit: JSON path (default bench/out/stac_long_stream_orbit.json)")
+    ap.add_argument("--lap", type=int, default=None, help="orbit: frames per lap of the room (default --frames)")
     args = ap.parse_args()
     if args.mode == "tiny":
         args.frames = args.frames or 10_000
@@ -136,6 +138,7 @@ def main():
     else:
         args.frames = args.frames or 300
         args.max_voxels = args.max_voxels or 0
+        args.lap = args.lap or args.frames
         run_orbit(args)
 
 

@@ -156,7 +156,7 @@ def scene_steps(cfg, args, scene: str, budget_bytes: int, impl: str = "this"):
     policy_cls = StacPolicy if impl == "this" else BASELINE["StacPolicy"]
     policy = policy_cls(cfg, opts, CameraCacheMode.PER_ITERATION, dtype)
     shape = StreamShape(1, args.chunk, args.height, args.width)
-    cache = jax.tree.map(lambda x: jnp.array(x, copy=True), policy.init(shape))
+    cache = jax.jit(lambda: policy.init(shape))()  # distinct buffers (donatable) without a second copy
     V = policy.voxel_slots()
     n_spread = min(V, 4 * args.chunk * (cfg.tokens_per_frame(args.height, args.width) - cfg.patch_start_idx))
 

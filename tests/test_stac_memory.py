@@ -1,0 +1,81 @@
+"""The compiled STAC update allocates no copy of the voxel store (issue 12: memory that follows use).
+
+XLA's own accounting of the compiled step (`memory_analysis().temp_size_in_bytes`, compile only, no data) must
+not grow with the store's capacity V: a select, sort or copy of the whole store per step would add about its
+size. The cache is donated, as in every stream step.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import pytest
+
+import stac_jax
+from stac_jax.cache.stac import StacPolicy
+from stac_jax.config import CameraCacheMode, ModelConfig
+from stac_jax.step import StreamShape
+
+CFG = ModelConfig.tiny()
+HH, WW, T = 56, 70, 4
+
+
+class FakeOut(NamedTuple):
+    """The ModelOut fields the policy update reads."""
+
+    agg_k: jax.ShapeDtypeStruct
+    agg_v: jax.ShapeDtypeStruct
+    agg_colsum: jax.ShapeDtypeStruct
+    world_points: jax.ShapeDtypeStruct
+    world_points_conf: jax.ShapeDtypeStruct
+    cam_k: jax.ShapeDtypeStruct
+    cam_v: jax.ShapeDtypeStruct
+
+
+def _fake_out(cfg, cache, dtype) -> FakeOut:
+    """ShapeDtypeStructs of the model outputs of one chunk (compile only)."""
+    p = cfg.tokens_per_frame(HH, WW)
+    n, c = T * p, cache.agg.k.shape[2]
+    sds = jax.ShapeDtypeStruct
+    kv = sds((cfg.depth, 1, n, cfg.num_heads, cfg.head_dim), dtype)
+    hc, dc = cfg.cam_heads, 2 * cfg.embed_dim // cfg.cam_heads
+    cam = sds((cfg.cam_iterations, cfg.cam_trunk_depth, 1, T, hc, dc), dtype)
+    return FakeOut(kv, kv, sds((cfg.depth, 1, cfg.num_heads, c + n), jnp.float32), sds((1, T, HH, WW, 3), jnp.float32),
+                   sds((1, T, HH, WW), jnp.float32), cam, cam)
+
+
+def _temp_and_store_bytes(voxels: int, dtype) -> tuple[int, int]:
+    policy = StacPolicy(CFG, stac_jax.CacheConfig.stac(max_voxels=voxels, store_budget_bytes=1 << 50),
+                        CameraCacheMode.PER_ITERATION, dtype)
+    shape = StreamShape(1, T, HH, WW)
+    cache = jax.eval_shape(lambda: policy.init(shape))
+    out = _fake_out(CFG, cache, dtype)
+    fi = jax.ShapeDtypeStruct((1, T), jnp.int32)
+
+    def update(c, o, f):
+        return policy.update(c, o, f, jnp.ones(f.shape, bool), shape)
+
+    compiled = jax.jit(update, donate_argnums=(0,)).lower(cache, out, fi).compile()
+    store = sum(x.size * jnp.dtype(x.dtype).itemsize for x in jax.tree.leaves(cache.extra.store))
+    return compiled.memory_analysis().temp_size_in_bytes, store
+
+
+def _growth(dtype) -> tuple[int, int]:
+    temp_small, store_small = _temp_and_store_bytes(256, dtype)
+    temp_big, store_big = _temp_and_store_bytes(1024, dtype)
+    return temp_big - temp_small, store_big - store_small
+
+
+def test_update_temporaries_do_not_grow_with_the_store_float32():
+    temp, store = _growth(jnp.float32)
+    assert store > 0
+    assert temp <= 0.05 * store, f"temporaries grew by {temp} B for {store} B more store"
+
+
+@pytest.mark.xfail(jax.default_backend() == "cpu", strict=True,
+                   reason="XLA's CPU backend runs a bfloat16 scatter in float32: the merge's row writes convert the "
+                          "whole K/V store there and back (a 2x store temporary per step); bench/RESULTS.md")
+def test_update_temporaries_do_not_grow_with_the_store_bfloat16():
+    temp, store = _growth(jnp.bfloat16)
+    assert temp <= 0.05 * store, f"temporaries grew by {temp} B for {store} B more store"
