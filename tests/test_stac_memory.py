@@ -2,7 +2,8 @@
 
 XLA's own accounting of the compiled step (`memory_analysis().temp_size_in_bytes`, compile only, no data) must
 not grow with the store's capacity V: a select, sort or copy of the whole store per step would add about its
-size. The cache is donated, as in every stream step.
+size. The cache is donated, as in every stream step. Before the store kept 16-bit K/V as uint16 bits, the
+bfloat16 step's temporaries were twice the store (bench/RESULTS.md, session 5).
 """
 from __future__ import annotations
 
@@ -73,9 +74,9 @@ def test_update_temporaries_do_not_grow_with_the_store_float32():
     assert temp <= 0.05 * store, f"temporaries grew by {temp} B for {store} B more store"
 
 
-@pytest.mark.xfail(jax.default_backend() == "cpu", strict=True,
-                   reason="XLA's CPU backend runs a bfloat16 scatter in float32: the merge's row writes convert the "
-                          "whole K/V store there and back (a 2x store temporary per step); bench/RESULTS.md")
-def test_update_temporaries_do_not_grow_with_the_store_bfloat16():
-    temp, store = _growth(jnp.bfloat16)
+@pytest.mark.parametrize("dtype", [jnp.bfloat16, jnp.float16], ids=["bfloat16", "float16"])
+def test_update_temporaries_do_not_grow_with_the_store_16_bit(dtype):
+    # XLA's CPU backend scatters 16-bit floats in float32 (a copy of the whole operand there and back): the store
+    # keeps 16-bit K/V as uint16 bits (voxel.kv_storage_dtype), whose scatter is in place
+    temp, store = _growth(dtype)
     assert temp <= 0.05 * store, f"temporaries grew by {temp} B for {store} B more store"

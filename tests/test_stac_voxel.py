@@ -26,14 +26,20 @@ def _strict_jax():
         yield
 
 
-def store_arrays(store):
-    return {name: np.asarray(getattr(store, name)).astype(np.float32)
-            if name in ("g_k", "g_v", "e_k", "e_v") else np.asarray(getattr(store, name))
+def store_arrays(store, value_dtype=None):
+    """The merge fields as numpy; K/V as float32 values (a 16-bit store holds their bits: give its dtype)."""
+    def kv(x):
+        x = np.asarray(x)
+        if x.dtype == np.uint16:
+            assert value_dtype is not None, "a store of 16-bit K/V needs its value dtype"
+            x = x.view(value_dtype)
+        return x.astype(np.float32)
+    return {name: kv(getattr(store, name)) if name in ("g_k", "g_v", "e_k", "e_v") else np.asarray(getattr(store, name))
             for name in MERGE_FIELDS}
 
 
-def assert_matches(store, ref: MergeRef, rtol=1e-5, atol=1e-6):
-    got = store_arrays(store)
+def assert_matches(store, ref: MergeRef, rtol=1e-5, atol=1e-6, value_dtype=None):
+    got = store_arrays(store, value_dtype)
     want = ref.to_arrays()
     np.testing.assert_array_equal(got["g_valid"], want["g_valid"], err_msg="g_valid")
     np.testing.assert_array_equal(got["e_valid"], want["e_valid"], err_msg="e_valid")
@@ -259,7 +265,7 @@ def test_merge_from_prefilled_state_full_g_and_almost_full_e():
         assert_matches(store, ref)
 
 
-@pytest.mark.parametrize("dtype", [jnp.float16])
+@pytest.mark.parametrize("dtype", [jnp.float16, jnp.bfloat16])
 def test_merge_low_precision_store_matches_rounded_reference(dtype):
     L, H, V, G, E, D, N = 2, 3, 16, 3, 4, 8, 48
     rng = np.random.default_rng(3)
@@ -272,9 +278,12 @@ def test_merge_low_precision_store_matches_rounded_reference(dtype):
         store = vx.merge_tokens(store, jnp.asarray(slot), jnp.asarray(k), jnp.asarray(v),
                                 jnp.asarray(score), lam=0.8)
         ref.merge(slot, k.astype(np.float32), v.astype(np.float32), score, 0.8)
-        assert store.g_k.dtype == dtype
+        assert store.g_k.dtype == vx.kv_storage_dtype(dtype) == jnp.uint16  # 16-bit K/V kept as their bits
         tol = 1e-2 if dtype == jnp.bfloat16 else 2e-3
-        assert_matches(store, ref, rtol=tol, atol=tol)
+        assert_matches(store, ref, rtol=tol, atol=tol, value_dtype=np_dtype)
+    with pytest.raises(TypeError, match="16-bit float"):  # the bits need the tokens' 16-bit dtype to mean values
+        vx.merge_tokens(store, jnp.asarray(slot), jnp.asarray(k, jnp.float32), jnp.asarray(v, jnp.float32),
+                        jnp.asarray(score), lam=0.8)
 
 
 def test_merge_ignores_slot_minus_one_and_empty_calls():

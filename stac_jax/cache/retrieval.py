@@ -25,6 +25,8 @@ from stac_jax.cache.voxel import (
     _is_batched,
     _lookup_b,
     check_store,
+    decode_kv,
+    kv_value_dtype,
     store_dims,
 )
 
@@ -143,7 +145,8 @@ def _gather_slots(x, slots):
     return jnp.take_along_axis(x, idx, axis=3)
 
 
-def _retrieve_impl(store: VoxelStore, slots, slots_ok, R: int, count_bias: bool, with_source: bool = False):
+def _retrieve_impl(store: VoxelStore, slots, slots_ok, R: int, count_bias: bool, with_source: bool = False,
+                   value_dtype=None):
     TRACE_COUNTS["retrieve"] += 1
     L, H, V, G, E, D = store_dims(store)
     B, S = slots.shape
@@ -169,15 +172,15 @@ def _retrieve_impl(store: VoxelStore, slots, slots_ok, R: int, count_bias: bool,
         slot = jnp.take_along_axis(jnp.broadcast_to(slots[:, None, None, :], (B, L, H, S)), i // K, axis=3)
         return jnp.clip(slot, 0, V - 1) * K + i % K
 
-    def gather(x, i):  # x [B, L, H, V*K, D], i [B, L, H, R] -> [B, L, H, R, D]
-        return jnp.take_along_axis(x, i[..., None], axis=3)
+    def gather(x, i):  # x [B, L, H, V*K, D] (K/V storage), i [B, L, H, R] -> values [B, L, H, R, D]
+        return decode_kv(jnp.take_along_axis(x, i[..., None], axis=3), value_dtype)
 
     gs, es = to_store(gi, G), to_store(ei, E)
     gk = gather(store.g_k.reshape(B, L, H, V * G, D), gs)
     gv = gather(store.g_v.reshape(B, L, H, V * G, D), gs)
     ek = gather(store.e_k.reshape(B, L, H, V * E, D), es)
     ev = gather(store.e_v.reshape(B, L, H, V * E, D), es)
-    zero = jnp.zeros((), store.g_k.dtype)
+    zero = jnp.zeros((), gk.dtype)
     k = jnp.where(from_g[..., None], gk, jnp.where(from_e[..., None], ek, zero))
     v = jnp.where(from_g[..., None], gv, jnp.where(from_e[..., None], ev, zero))
     if count_bias:
@@ -193,7 +196,7 @@ def _retrieve_impl(store: VoxelStore, slots, slots_ok, R: int, count_bias: bool,
     return out
 
 
-_retrieve_jit = jax.jit(_retrieve_impl, static_argnames=("R", "count_bias", "with_source"))
+_retrieve_jit = jax.jit(_retrieve_impl, static_argnames=("R", "count_bias", "with_source", "value_dtype"))
 
 
 def _check_budget(R, count_bias):
@@ -206,25 +209,28 @@ def _check_budget(R, count_bias):
 
 
 def retrieve_slots(store: VoxelStore, slots: jax.Array, slots_ok: jax.Array, R: int, *, count_bias: bool = True,
-                   with_source: bool = False):
+                   with_source: bool = False, value_dtype=None):
     """Batched store: gathers the G u E entries of the listed slots (`neighbor_slots`) into R slots per
     (layer, head). Only the listed voxels are read: the cost follows S, not the capacity V.
 
     slots [B, S] int32 (ascending; ties in the ranking go to the earlier list position), slots_ok [B, S].
     Returns k, v [B, L, H, R, D], bias [B, L, H, R], valid [B, L, H, R], n_retrieved [B] (see `retrieve`), and
     with `with_source=True` also source [B, L, H, R] int32: the store slot of each entry (-1: padding).
+    value_dtype: the dtype of the returned k, v; needed for a store of 16-bit K/V (`voxel.kv_storage_dtype`),
+    which holds their bits; a float store returns its own dtype.
     """
     check_store(store)
     B = store.codes.shape[0]
+    value_dtype = kv_value_dtype(store.g_k.dtype, store.g_k.dtype if value_dtype is None else value_dtype)
     _check_array("slots", slots, (B, None), "int")
     _check_array("slots_ok", slots_ok, (B, slots.shape[1]), "bool")
     _check_budget(R, count_bias)
     return _retrieve_jit(store, slots.astype(jnp.int32), slots_ok, R=int(R), count_bias=count_bias,
-                         with_source=bool(with_source))
+                         with_source=bool(with_source), value_dtype=jnp.dtype(value_dtype))
 
 
 def retrieve(
-    store: VoxelStore, selected: jax.Array, R: int, *, count_bias: bool = True
+    store: VoxelStore, selected: jax.Array, R: int, *, count_bias: bool = True, value_dtype=None
 ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array, jax.Array]:
     """Gathers the G u E entries of the selected voxels into R slots per (layer, head).
 
@@ -236,6 +242,7 @@ def retrieve(
       selected: [(B,) V] bool slots to read (from `neighbor_voxels`).
       R: budget (static Python int >= 1).
       count_bias: add log(n) to representatives' logits (else 0).
+      value_dtype: dtype of the returned k, v (needed for a store of 16-bit K/V; see `retrieve_slots`).
 
     Returns:
       k, v [(B,) L, H, R, D] in the cache dtype (0 in padding), bias [(B,) L, H, R] f32 (log n for
@@ -247,7 +254,8 @@ def retrieve(
     V = store.codes.shape[-1]
     _check_array("selected", selected, tuple(store.n_used.shape) + (V,), "bool")
     _check_budget(R, count_bias)
+    value_dtype = kv_value_dtype(store.g_k.dtype, store.g_k.dtype if value_dtype is None else value_dtype)
     b, sel = (store, selected) if batched else (_add_batch(store), selected[None])
     slots = jax.vmap(lambda m: jnp.nonzero(m, size=V, fill_value=V)[0])(sel).astype(jnp.int32)
-    out = _retrieve_jit(b, slots, slots < V, R=int(R), count_bias=count_bias)
+    out = _retrieve_jit(b, slots, slots < V, R=int(R), count_bias=count_bias, value_dtype=jnp.dtype(value_dtype))
     return out if batched else tuple(x[0] for x in out)

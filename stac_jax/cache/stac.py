@@ -354,7 +354,8 @@ class StacPolicy:
         slots, slots_ok, overflow = retrieval.neighbor_slots(store, ijk, has, o.retrieval_radius, s_max)
         store = voxel.touch(store, slots, slots_ok, now)
         rk, rv, rbias, rok, n_ret, source = retrieval.retrieve_slots(store, slots, slots_ok, r,
-                                                                     count_bias=o.count_bias, with_source=True)
+                                                                     count_bias=o.count_bias, with_source=True,
+                                                                     value_dtype=self.dtype)
         rbias = jnp.where(rok, rbias, NEG_INF)
         return store, (rk, rv, rbias, source), n_ret, overflow
 

@@ -77,14 +77,14 @@ class VoxelStore(NamedTuple):
     slot_ijk: jax.Array   # [B, V, 3] int32 integer voxel coords of each slot
     last_used: jax.Array  # [B, V] int32 frame index of the last observation / retrieval of each slot
     n_used: jax.Array     # [B] int32 slots in use
-    g_k: jax.Array        # [B, L, H, V, G, D] cache dtype, merged representatives (keys)
-    g_v: jax.Array        # [B, L, H, V, G, D] cache dtype, merged representatives (values)
+    g_k: jax.Array        # [B, L, H, V, G, D] kv storage dtype (`kv_storage_dtype`), merged representatives (keys)
+    g_v: jax.Array        # [B, L, H, V, G, D] kv storage dtype, merged representatives (values)
     g_z: jax.Array        # [B, L, H, V, G] f32 cumulative weight Z
     g_n: jax.Array        # [B, L, H, V, G] f32 token count n (for the log n bias)
     g_score: jax.Array    # [B, L, H, V, G] f32 pivot score (max over everything merged in)
     g_valid: jax.Array    # [B, L, H, V, G] bool
-    e_k: jax.Array        # [B, L, H, V, E, D] cache dtype, buffered evicted tokens (keys)
-    e_v: jax.Array        # [B, L, H, V, E, D] cache dtype, buffered evicted tokens (values)
+    e_k: jax.Array        # [B, L, H, V, E, D] kv storage dtype, buffered evicted tokens (keys)
+    e_v: jax.Array        # [B, L, H, V, E, D] kv storage dtype, buffered evicted tokens (values)
     e_score: jax.Array    # [B, L, H, V, E] f32
     e_valid: jax.Array    # [B, L, H, V, E] bool, always a prefix (the buffer fills in order)
     n_g: jax.Array        # [B] int32 valid representatives over all (L, H, V) (running count)
@@ -102,7 +102,7 @@ def _check_pos_int(name: str, value, minimum: int = 1) -> int:
 
 
 def _check_array(name: str, x, shape: tuple, kind: str) -> None:
-    """Checks rank/shape (None = any size) and dtype kind ('int', 'float', 'bool')."""
+    """Checks rank/shape (None = any size) and dtype kind ('int', 'float', 'bool', 'kv': float or uint16 bits)."""
     if not hasattr(x, "shape") or not hasattr(x, "dtype"):
         raise TypeError(f"{name} must be an array, got {type(x).__name__}")
     if len(x.shape) != len(shape) or any(
@@ -114,6 +114,7 @@ def _check_array(name: str, x, shape: tuple, kind: str) -> None:
         "int": jnp.issubdtype(x.dtype, jnp.integer),
         "float": jnp.issubdtype(x.dtype, jnp.floating),
         "bool": x.dtype == jnp.bool_,
+        "kv": jnp.issubdtype(x.dtype, jnp.floating) or x.dtype == jnp.uint16,
     }[kind]
     if not ok:
         raise TypeError(f"{name} must have a {kind} dtype, got {x.dtype}")
@@ -233,6 +234,40 @@ def count_no_voxel(valid: jax.Array, has_voxel: jax.Array) -> jax.Array:
 # ----------------------------------------------------------------------------------------------
 
 _ENTRY_FIELDS = ("g_k", "g_v", "g_z", "g_n", "g_score", "g_valid", "e_k", "e_v", "e_score", "e_valid")
+KV_BITS = jnp.dtype(jnp.uint16)  # how the store holds 16-bit float keys and values
+
+
+def kv_storage_dtype(dtype) -> jnp.dtype:
+    """The dtype of the store's K/V arrays for keys and values of `dtype`: 16-bit floats are kept as their bit
+    patterns (uint16). XLA's CPU backend has no 16-bit float scatter: it converts the whole operand to float32,
+    scatters and converts back, i.e. a float32 copy of the K/V store per merge write; an integer scatter is in
+    place (bench/RESULTS.md, session 5). Other dtypes are kept as they are."""
+    dtype = jnp.dtype(dtype)
+    return KV_BITS if dtype.itemsize == 2 else dtype
+
+
+def kv_value_dtype(store_kv_dtype, value_dtype) -> jnp.dtype:
+    """The value dtype of K/V held as `store_kv_dtype`, given the caller's `value_dtype` (its cache's dtype):
+    a bits store needs a 16-bit float (which one the bits are); a float store keeps its own dtype."""
+    store_kv_dtype, value_dtype = jnp.dtype(store_kv_dtype), jnp.dtype(value_dtype)
+    if store_kv_dtype == KV_BITS:
+        if not (jnp.issubdtype(value_dtype, jnp.floating) and value_dtype.itemsize == 2):
+            raise TypeError(f"the store holds 16-bit float keys/values as uint16 bits; the tokens must be a 16-bit "
+                            f"float (float16 or bfloat16, the store's dtype), got {value_dtype}")
+        return value_dtype
+    return store_kv_dtype
+
+
+def encode_kv(x: jax.Array, value_dtype, store_kv_dtype) -> jax.Array:
+    """Values (any float dtype) -> the store's K/V storage (rounded to `value_dtype`)."""
+    x = x.astype(value_dtype)
+    return jax.lax.bitcast_convert_type(x, KV_BITS) if jnp.dtype(store_kv_dtype) == KV_BITS else x
+
+
+def decode_kv(x: jax.Array, value_dtype) -> jax.Array:
+    """The store's K/V storage -> values of `value_dtype` (a bitcast for 16-bit floats; no copy of the store
+    when applied to gathered rows)."""
+    return jax.lax.bitcast_convert_type(x, value_dtype) if x.dtype == KV_BITS else x
 
 
 def _is_batched(store: VoxelStore) -> bool:
@@ -277,6 +312,7 @@ def init_voxel_store(L: int, H: int, V: int, G: int, E: int, D: int, dtype=jnp.f
     if not jnp.issubdtype(dtype, jnp.floating):
         raise TypeError(f"dtype must be a floating dtype, got {dtype}")
     f32, i32 = jnp.float32, jnp.int32
+    kv = kv_storage_dtype(dtype)
     return VoxelStore(
         codes=jnp.full(b + (V,), EMPTY_CODE, i32),
         slot_of=jnp.full(b + (V,), NO_VOXEL, i32),
@@ -284,14 +320,14 @@ def init_voxel_store(L: int, H: int, V: int, G: int, E: int, D: int, dtype=jnp.f
         slot_ijk=jnp.zeros(b + (V, 3), i32),
         last_used=jnp.zeros(b + (V,), i32),
         n_used=jnp.zeros(b, i32),
-        g_k=jnp.zeros(b + (L, H, V, G, D), dtype),
-        g_v=jnp.zeros(b + (L, H, V, G, D), dtype),
+        g_k=jnp.zeros(b + (L, H, V, G, D), kv),
+        g_v=jnp.zeros(b + (L, H, V, G, D), kv),
         g_z=jnp.zeros(b + (L, H, V, G), f32),
         g_n=jnp.zeros(b + (L, H, V, G), f32),
         g_score=jnp.zeros(b + (L, H, V, G), f32),
         g_valid=jnp.zeros(b + (L, H, V, G), jnp.bool_),
-        e_k=jnp.zeros(b + (L, H, V, E, D), dtype),
-        e_v=jnp.zeros(b + (L, H, V, E, D), dtype),
+        e_k=jnp.zeros(b + (L, H, V, E, D), kv),
+        e_v=jnp.zeros(b + (L, H, V, E, D), kv),
         e_score=jnp.zeros(b + (L, H, V, E), f32),
         e_valid=jnp.zeros(b + (L, H, V, E), jnp.bool_),
         n_g=jnp.zeros(b, i32),
@@ -318,11 +354,11 @@ def check_store(store: VoxelStore) -> None:
     L, H, V, G, E, D = store_dims(store)
     want = {
         "codes": ((V,), "int"), "slot_of": ((V,), "int"), "slot_code": ((V,), "int"),
-        "slot_ijk": ((V, 3), "int"), "last_used": ((V,), "int"), "g_k": ((L, H, V, G, D), "float"),
-        "g_v": ((L, H, V, G, D), "float"), "g_z": ((L, H, V, G), "float"),
+        "slot_ijk": ((V, 3), "int"), "last_used": ((V,), "int"), "g_k": ((L, H, V, G, D), "kv"),
+        "g_v": ((L, H, V, G, D), "kv"), "g_z": ((L, H, V, G), "float"),
         "g_n": ((L, H, V, G), "float"), "g_score": ((L, H, V, G), "float"),
-        "g_valid": ((L, H, V, G), "bool"), "e_k": ((L, H, V, E, D), "float"),
-        "e_v": ((L, H, V, E, D), "float"), "e_score": ((L, H, V, E), "float"),
+        "g_valid": ((L, H, V, G), "bool"), "e_k": ((L, H, V, E, D), "kv"),
+        "e_v": ((L, H, V, E, D), "kv"), "e_score": ((L, H, V, E), "float"),
         "e_valid": ((L, H, V, E), "bool"),
         "n_g": ((), "int"), "n_e": ((), "int"), "dropped": ((), "int"), "evicted": ((), "int"),
     }
@@ -727,8 +763,15 @@ def _merge_tokens_impl(store: VoxelStore, slot, k, v, score, lam, weighting: Mer
         order_rows = rows.reshape(R * N)[order]
     s32 = score.astype(jnp.float32).reshape(R * N)[order]
     lam = jnp.asarray(lam, jnp.float32)
+    value_dtype = kv_value_dtype(store.g_k.dtype, k.dtype)  # what the K/V entries are rounded to
     fields = {name: getattr(store, name).reshape((R * V,) + getattr(store, name).shape[4:])
               for name in _MERGE_FIELDS}  # [R*V, G|E, (D)]
+
+    def load(name, x):  # gathered rows of a store field -> the loop's state (K/V in float32)
+        return decode_kv(x, value_dtype).astype(jnp.float32) if name in _FLOAT_FIELDS else x
+
+    def store_as(name, x, like):  # the loop's state -> the store field's dtype
+        return encode_kv(x, value_dtype, like.dtype) if name in _FLOAT_FIELDS else x.astype(like.dtype)
 
     def per_stream(x):  # [R, S, G|E] bool -> [B] int32
         return jnp.sum(x.reshape(B, -1), axis=1, dtype=jnp.int32)
@@ -736,8 +779,7 @@ def _merge_tokens_impl(store: VoxelStore, slot, k, v, score, lam, weighting: Mer
     def run_block(fields, n_g, n_e, start, count, slot_b):
         """Gathers the groups' state once, runs the rank loop on it, scatters it back once."""
         row = row_base + jnp.minimum(slot_b, V - 1)  # [R, S]; unused groups read slot V-1, unchanged
-        state = {name: (x[row].astype(jnp.float32) if name in _FLOAT_FIELDS else x[row])
-                 for name, x in fields.items()}  # each [R, S, G|E, (D)]
+        state = {name: load(name, x[row]) for name, x in fields.items()}  # each [R, S, G|E, (D)]
         n_g = n_g - per_stream(state["g_valid"])
         n_e = n_e - per_stream(state["e_valid"])
         e_valid = state.pop("e_valid")
@@ -758,7 +800,7 @@ def _merge_tokens_impl(store: VoxelStore, slot, k, v, score, lam, weighting: Mer
         state["e_valid"] = jax.lax.broadcasted_iota(jnp.int32, e_valid.shape, 2) < state["e_len"][..., None]
         state = {name: state[name] for name in _MERGE_FIELDS}
         dst = jnp.where(count > 0, row, R * V)  # unused groups are dropped
-        fields = {name: x.at[dst].set(state[name].astype(x.dtype), mode="drop") for name, x in fields.items()}
+        fields = {name: x.at[dst].set(store_as(name, state[name], x), mode="drop") for name, x in fields.items()}
         return fields, n_g + per_stream(state["g_valid"]), n_e + per_stream(state["e_valid"])
 
     # Groups are sorted by size (largest first) and a block's trip count is its first group's size, so with
