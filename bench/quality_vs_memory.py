@@ -113,7 +113,12 @@ POLICIES = (
     Policy("stac_chunk1", "STAC w/o CO (chunk 1)", "stac", stac=(("chunk_size", 1),)),
     # diagnostic, not a tuned default: confidences are >= 1 (1 + exp), so 1.0 lets every token into the voxels
     Policy("stac_gate_off", "STAC, conf gate off (diagnostic)", "stac", stac=(("conf_threshold", 1.0),)),
+    # diagnostics: how far back the full cache's gain reaches (not in the default "all" table)
+    Policy("window16", "W16 (diagnostic)", "window", window=16),
+    Policy("window32", "W32 (diagnostic)", "window", window=32),
+    Policy("window64", "W64 (diagnostic)", "window", window=64),
 )
+DIAGNOSTIC_WINDOWS = ("window16", "window32", "window64")
 BY_NAME = {p.name: p for p in POLICIES}
 
 
@@ -621,9 +626,11 @@ def parse_args(argv=None):
                     help="first scene seed (held out: >= 10**6)")
     ap.add_argument("--height", type=int, default=112)
     ap.add_argument("--width", type=int, default=112)
-    ap.add_argument("--policies", type=lambda s: list(POLICIES) if s == "all" else parse_policies(s),
-                    default=list(POLICIES),
-                    help="comma-separated: " + ", ".join(BY_NAME) + " (default all)")
+    ap.add_argument("--policies", type=lambda s: ([p for p in POLICIES if p.name not in DIAGNOSTIC_WINDOWS]
+                                                  if s == "all" else parse_policies(s)),
+                    default=[p for p in POLICIES if p.name not in DIAGNOSTIC_WINDOWS],
+                    help="comma-separated: " + ", ".join(BY_NAME) + " ('all', the default: every one but the "
+                         "diagnostic windows " + ", ".join(DIAGNOSTIC_WINDOWS) + ")")
     ap.add_argument("--window-eq", type=int, default=None, help="window_eq size (default: from the stac runs)")
     ap.add_argument("--recon-frame-stride", type=int, default=2, help="recon metrics on every n-th frame")
     ap.add_argument("--recon-pixel-stride", type=int, default=4, help="recon metrics on every n-th pixel row/col")

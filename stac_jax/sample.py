@@ -89,7 +89,7 @@ def install_model(export_dir, dest=MODEL_DIR) -> dict:
         raise ValueError(f"{export_dir} holds {size / 2**20:.1f} MiB; the bundled model must be <= 40 MiB")
     stac_jax.load(export_dir)  # params restore against the config
     training = meta.get("training", {})
-    meta["source"] = (f"stac_jax.train ({training.get('steps', '?')} steps) on randomised synthetic rooms at "
+    meta["source"] = (f"stac_jax.train ({training.get('total_steps', training.get('steps', '?'))} steps) on randomised synthetic rooms at "
                       f"{training.get('config', {}).get('data', {}).get('height', '?')}px (docs/TRAINING.md); "
                       "never trained on real images")
     partial = os.path.abspath(dest) + ".partial"
@@ -131,7 +131,8 @@ def readme_block(stats: dict) -> str:
 def read_model_steps(checkpoint) -> int | str:
     from stac_jax.checkpoint import read_meta
 
-    return read_meta(checkpoint).get("training", {}).get("steps", "?")
+    training = read_meta(checkpoint).get("training", {})
+    return training.get("total_steps", training.get("steps", "?"))
 
 
 def update_readme(stats_path, readme: str = "README.md") -> None:

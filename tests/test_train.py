@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 import stac_jax
-from stac_jax.checkpoint import Model
+from stac_jax.checkpoint import Model, read_meta
 from stac_jax.eval.synthetic.training import Split
 from stac_jax.model.vggt import CausalVGGT
 from stac_jax.train import losses
@@ -301,6 +301,7 @@ def test_init_from_starts_at_the_checkpoints_params_and_refuses_another_model(tm
     for x, y in zip(jax.tree.leaves(params), jax.tree.leaves(stac_jax.load(first.final).params)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     tuned = train(tuned_cfg, tmp_path / "tuned", log=lambda m: None)
+    assert read_meta(tuned.final)["training"]["total_steps"] == CFG.steps + 1  # the model's steps, both runs
     fresh = train(TrainConfig(**{**tuned_cfg.__dict__, "init_from": None}), tmp_path / "fresh", log=lambda m: None)
     assert tuned.log[0]["objective"] < fresh.log[0]["objective"]  # the trained start is better than a fresh one
     assert train_step_for(tuned_cfg)[1]._cache_size() == 1  # one compiled step for both starts

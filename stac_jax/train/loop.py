@@ -202,12 +202,22 @@ def _prepare_out(out: Path, cfg: TrainConfig, resume: bool) -> None:
         _write_json(cfg_path, cfg.to_dict())
 
 
+def _training_meta(cfg: TrainConfig, step: int) -> dict:
+    """The export's "training" record: this run's steps and config, and with `init_from` the steps of every run
+    before it (`total_steps`, what the model has been trained for)."""
+    before = 0
+    if cfg.init_from is not None:
+        prior = ckpt.read_meta(cfg.init_from).get("training", {})
+        before = int(prior.get("total_steps", prior.get("steps", 0)))
+    return {"steps": step, "total_steps": before + step, "config": cfg.to_dict()}
+
+
 def _export(out: Path, params, cfg: TrainConfig, step: int) -> Path:
     final, partial = out / "final", out / ".final.partial"
     if partial.exists():
         shutil.rmtree(partial)
     ckpt.save(partial, params, cfg.model, ModelKind.STREAM3R,
-              extra={"training": {"steps": step, "config": cfg.to_dict()}})
+              extra={"training": _training_meta(cfg, step)})
     if final.exists():
         shutil.rmtree(final)  # only reached on our own run directory (resume checked its train_config.json)
     os.replace(partial, final)
@@ -248,7 +258,7 @@ def export_latest(run_dir, dest) -> tuple[Path, int]:
                 raise
     shutil.rmtree(partial)
     ckpt.save(partial, params, cfg.model, ModelKind.STREAM3R,
-              extra={"training": {"steps": step, "config": cfg.to_dict()}})
+              extra={"training": _training_meta(cfg, step)})
     os.replace(partial, dest)
     return dest, step
 

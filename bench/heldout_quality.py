@@ -1,0 +1,87 @@
+"""Issue 8's model targets on held-out synthetic sequences: depth AbsRel and δ<1.25 (one scale per sequence), ATE
+as a percentage of the path (Sim(3)), point Acc — for one or more checkpoints, side by side on the same sequences.
+
+    PYTHONPATH=. python bench/heldout_quality.py [--checkpoint DIR ...] [--sequences 24] [--frames 16]
+
+Sequences: `make_sequence` of the held-out seeds HELD_OUT_START + 2000 + i (never drawn in training; not the
+sample, not tests/test_demo.py's OTHER_SEED), at the model's training size, streamed with the full cache in
+chunks of 1 (the training forward's causality). The same scoring as `stac-jax reconstruct` (`ground_truth.score`).
+Writes bench/out/heldout_quality.json (means and medians per checkpoint, and every sequence's numbers).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+
+import numpy as np
+
+import stac_jax
+from stac_jax.cli import DEMO_CHECKPOINT
+from stac_jax.eval.synthetic.training import HELD_OUT_START, make_sequence
+from stac_jax.ground_truth import GroundTruth, score
+
+FIRST_SEED = HELD_OUT_START + 2000
+TARGETS = {"abs_rel": 0.10, "delta_125": 0.90, "ate_percent": 5.0}
+
+
+def _truth(seq) -> GroundTruth:
+    return GroundTruth(np.where(seq.valid, seq.depth, 0.0), seq.intrinsic.astype(np.float64),
+                       seq.extrinsic.astype(np.float64))
+
+
+def evaluate(model, seeds, frames: int, size: int) -> list[dict]:
+    rows = []
+    for seed in seeds:
+        seq = make_sequence(seed, frames, size, size)
+        session = stac_jax.Session(model, stac_jax.CacheConfig.full(frames), 1)
+        out = []
+        for frame in seq.images:
+            out += session.push(frame)
+        out += session.flush()
+        pred = {f: np.stack([np.asarray(getattr(r, f)) for r in out]) for f in ("depth", "world_points", "extrinsic")}
+        err = score(_truth(seq), pred["depth"], pred["world_points"], pred["extrinsic"])
+        cam = err["camera"]
+        rows.append(dict(seed=seed, abs_rel=err["depth"]["abs_rel"], delta_125=err["depth"]["delta_125"],
+                         ate_percent=cam.get("ate_percent", float("nan")), ate_m=cam.get("ate_m", float("nan")),
+                         rpe_rot_deg=cam.get("rpe_rot_deg", float("nan")),
+                         acc_m=err["points"].get("acc_m", float("nan"))))
+    return rows
+
+
+def summarise(rows: list[dict]) -> dict:
+    keys = ("abs_rel", "delta_125", "ate_percent", "ate_m", "rpe_rot_deg", "acc_m")
+    return {**{f"{k}_mean": float(np.nanmean([r[k] for r in rows])) for k in keys},
+            **{f"{k}_median": float(np.nanmedian([r[k] for r in rows])) for k in keys}}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--checkpoint", action="append", default=None, help="stac_jax checkpoint (repeatable; "
+                    "default: the shipped model)")
+    ap.add_argument("--sequences", type=int, default=24)
+    ap.add_argument("--frames", type=int, default=16)
+    ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "out", "heldout_quality.json"))
+    args = ap.parse_args()
+    seeds = [FIRST_SEED + i for i in range(args.sequences)]
+    results = {}
+    for path in args.checkpoint or [DEMO_CHECKPOINT]:
+        model = stac_jax.load(path)
+        rows = evaluate(model, seeds, args.frames, model.config.img_size)
+        results[path] = dict(summary=summarise(rows), sequences=rows)
+        s = results[path]["summary"]
+        print(f"{path}: AbsRel {s['abs_rel_mean']:.3f} (median {s['abs_rel_median']:.3f})  "
+              f"delta<1.25 {s['delta_125_mean']:.3f}  ATE {s['ate_percent_mean']:.1f}% (median "
+              f"{s['ate_percent_median']:.1f}%)  RPE rot {s['rpe_rot_deg_mean']:.2f} deg  Acc {s['acc_m_mean']:.3f} m",
+              flush=True)
+    os.makedirs(os.path.dirname(args.out), exist_ok=True)
+    tmp = args.out + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(dict(seeds=seeds, frames=args.frames, cache="full, chunk 1", targets=TARGETS, results=results),
+                  f, indent=1)
+    os.replace(tmp, args.out)
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
