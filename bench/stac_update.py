@@ -148,6 +148,16 @@ def peak_rss_gb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
 
 
+def rss_now_gb() -> float:
+    """Resident memory now (Linux /proc; the peak above includes the compile's)."""
+    try:
+        with open("/proc/self/status") as f:
+            kb = next(int(line.split()[1]) for line in f if line.startswith("VmRSS:"))
+        return kb / 2**20
+    except (OSError, StopIteration):
+        return float("nan")
+
+
 def scene_steps(cfg, args, scene: str, budget_bytes: int, impl: str = "this"):
     """Generator: yields after each timed update step of `scene`; its last value is the scene's result dict.
     impl "this": this checkout's StacPolicy; "base": the one `--baseline` loaded."""
@@ -181,12 +191,15 @@ def scene_steps(cfg, args, scene: str, budget_bytes: int, impl: str = "this"):
         t0, c0 = time.perf_counter(), time.process_time()
         cache, stats = step(cache, out, fi)
         stats = jax.tree.map(lambda x: int(np.asarray(x)[0]), stats)
+        del out  # the next chunk's synthetic outputs are made after this one's are freed (one chunk held at a time)
         dt, cpu = time.perf_counter() - t0, time.process_time() - c0
         mem = policy.memory_stats(cache, stats)
         rows.append(dict(step=i, frames=[frame0, frame0 + args.chunk - 1], update_s=dt, update_cpu_s=cpu, **stats,
-                         kv_bytes_total=int(np.asarray(mem["kv_bytes_total"])), rss_gb=peak_rss_gb()))
+                         kv_bytes_total=int(np.asarray(mem["kv_bytes_total"])), rss_gb=peak_rss_gb(),
+                         rss_now_gb=rss_now_gb()))
         print(f"  {scene:8s} {impl:4s} step {i:3d} update {dt:8.3f} s (cpu {cpu:7.2f} s)  voxels {stats['active_voxels']:6d}  evicted "
-              f"{stats['evicted_voxels']:7d}  dropped {stats['dropped_tokens']:7d}  rss {peak_rss_gb():5.2f} GB",
+              f"{stats['evicted_voxels']:7d}  dropped {stats['dropped_tokens']:7d}  rss {peak_rss_gb():5.2f} GB "
+              f"(now {rss_now_gb():5.2f})",
               flush=True)
         if i < args.steps - 1:
             yield None
