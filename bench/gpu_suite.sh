@@ -14,6 +14,8 @@
 #                  (smoke: --help only)
 #   stream         bench/random_stream.py: 40 frames, STAC, chunk 4, 518x392, bf16, random released-size model:
 #                  ms per frame and jax.devices()[0].memory_stats() (smoke: tiny model, 8 frames, 56x70, f32)
+#   store_memory   tests/test_stac_memory.py on the GPU: the compiled STAC update's temporaries do not grow with
+#                  the voxel store (float32, bfloat16, float16) (smoke: not run; the CPU CI runs it)
 # A failing part does not stop the others; the script exits non-zero if any part failed.
 set -u
 
@@ -23,7 +25,7 @@ while [ $# -gt 0 ]; do
   case "$1" in
     --cpu-smoke) MODE=cpu-smoke; shift ;;
     --out) OUT="${2:?--out needs a file name}"; shift 2 ;;
-    -h|--help) sed -n '2,18p' "$0"; exit 0 ;;
+    -h|--help) sed -n '2,19p' "$0"; exit 0 ;;
     *) echo "gpu_suite.sh: unknown argument $1 (use --cpu-smoke, --out FILE)" >&2; exit 2 ;;
   esac
 done
@@ -91,6 +93,7 @@ fi
 if [ "$MODE" = gpu ]; then
   run_part stream 190 "$PY" bench/random_stream.py --frames 40 --height 392 --width 518 --chunk 4 --cache stac \
     --dtype bfloat16 --out "$WORK/stream.json"
+  run_part store_memory 60 "$PY" -m pytest -q -x tests/test_stac_memory.py  # last: what the budget leaves
 else
   run_part stream 300 "$PY" bench/random_stream.py --tiny --frames 8 --height 56 --width 70 --chunk 4 --cache stac \
     --dtype float32 --out "$WORK/stream.json"
