@@ -161,6 +161,38 @@ def test_retrieve_after_merging_pipeline():
     assert int(got[4]) == want[4] > 0
 
 
+@pytest.mark.parametrize("dtype", [jnp.float16, jnp.bfloat16], ids=["float16", "bfloat16"])
+def test_retrieve_from_a_16_bit_store_equals_the_rounded_float32_one(dtype):
+    """A 16-bit store holds K/V as uint16 bits; retrieval gives them back as `value_dtype`, equal to a float32
+    store fed the same (rounded) tokens."""
+    rng = np.random.default_rng(6)
+    N = 30
+    xyz = rng.uniform(-0.2, 0.2, (N, 3)).astype(np.float32)
+    ijk, code, has = vx.voxelize(jnp.asarray(xyz), jnp.ones((N,), bool), 0.05)
+    got = {}
+    k = jnp.asarray(rng.normal(size=(L, H, N, D)), dtype)
+    v = jnp.asarray(rng.normal(size=(L, H, N, D)), dtype)
+    score = jnp.asarray(rng.random((L, H, N)), jnp.float32)
+    for name, store_dtype in (("bits", dtype), ("f32", jnp.float32)):
+        store = vx.init_voxel_store(L, H, V, G, E, D, store_dtype)
+        store, slot = vx.assign_slots(store, code, has)
+        slots = jnp.broadcast_to(slot, (L, H, N))
+        toks = (k, v) if name == "bits" else (k.astype(jnp.float32), v.astype(jnp.float32))
+        store = vx.merge_tokens(store, slots, *toks, score, lam=0.2)
+        sel = rt.neighbor_voxels(store, ijk[:5], has[:5], radius_voxels=2)
+        got[name] = rt.retrieve(store, sel, 25, value_dtype=dtype if name == "bits" else None)
+        if name == "bits":
+            assert store.g_k.dtype == jnp.uint16
+            with pytest.raises(TypeError, match="value_dtype"):
+                rt.retrieve(store, sel, 25)
+    assert got["bits"][0].dtype == dtype and got["f32"][0].dtype == jnp.float32
+    np.testing.assert_array_equal(got["bits"][3], got["f32"][3])
+    assert int(got["bits"][4]) == int(got["f32"][4]) > 0
+    for a, b in zip(got["bits"][:2], got["f32"][:2]):  # merged in float32 either way, rounded once when stored
+        tol = 2e-2 if dtype == jnp.bfloat16 else 2e-3
+        np.testing.assert_allclose(np.asarray(a, np.float32), np.asarray(b), rtol=tol, atol=tol)
+
+
 def test_retrieval_rejects_bad_input():
     store = vx.init_voxel_store(L, H, V, G, E, D, jnp.float32)
     sel = jnp.ones((V,), bool)

@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from stac_jax.cache.voxel import (
+    KV_BITS,
     VoxelStore,
     _add_batch,
     _check_array,
@@ -199,6 +200,16 @@ def _retrieve_impl(store: VoxelStore, slots, slots_ok, R: int, count_bias: bool,
 _retrieve_jit = jax.jit(_retrieve_impl, static_argnames=("R", "count_bias", "with_source", "value_dtype"))
 
 
+def _value_dtype(store: VoxelStore, value_dtype):
+    """The dtype retrieval returns k, v in: a float store's own, or `value_dtype` for a store of 16-bit bits."""
+    if value_dtype is None:
+        if store.g_k.dtype == KV_BITS:
+            raise TypeError("this store holds 16-bit keys/values as uint16 bits: pass value_dtype (the cache's "
+                            "float16 or bfloat16)")
+        return store.g_k.dtype
+    return kv_value_dtype(store.g_k.dtype, value_dtype)
+
+
 def _check_budget(R, count_bias):
     if isinstance(R, bool) or not isinstance(R, (int, np.integer)):
         raise TypeError(f"R must be a Python int, got {type(R).__name__}")
@@ -221,7 +232,7 @@ def retrieve_slots(store: VoxelStore, slots: jax.Array, slots_ok: jax.Array, R: 
     """
     check_store(store)
     B = store.codes.shape[0]
-    value_dtype = kv_value_dtype(store.g_k.dtype, store.g_k.dtype if value_dtype is None else value_dtype)
+    value_dtype = _value_dtype(store, value_dtype)
     _check_array("slots", slots, (B, None), "int")
     _check_array("slots_ok", slots_ok, (B, slots.shape[1]), "bool")
     _check_budget(R, count_bias)
@@ -254,7 +265,7 @@ def retrieve(
     V = store.codes.shape[-1]
     _check_array("selected", selected, tuple(store.n_used.shape) + (V,), "bool")
     _check_budget(R, count_bias)
-    value_dtype = kv_value_dtype(store.g_k.dtype, store.g_k.dtype if value_dtype is None else value_dtype)
+    value_dtype = _value_dtype(store, value_dtype)
     b, sel = (store, selected) if batched else (_add_batch(store), selected[None])
     slots = jax.vmap(lambda m: jnp.nonzero(m, size=V, fill_value=V)[0])(sel).astype(jnp.int32)
     out = _retrieve_jit(b, slots, slots < V, R=int(R), count_bias=count_bias, value_dtype=jnp.dtype(value_dtype))

@@ -240,7 +240,7 @@ def export_latest(run_dir, dest) -> tuple[Path, int]:
     partial = dest.parent / f".{dest.name}.partial"
     if partial.exists():
         shutil.rmtree(partial)
-    params, opt_state = fresh_state(cfg)
+    params, opt_state = fresh_state(dataclasses.replace(cfg, init_from=None))  # shapes only: no need to load it
     target = jax.tree.map(ocp.utils.to_shape_dtype_struct, {"params": params, "opt_state": opt_state})
     for attempt in range(3):  # a running trainer deletes old steps: copy the newest one away, then read the copy
         steps = sorted(int(p.name) for p in (run_dir / "state").glob("[0-9]*") if p.is_dir())
@@ -274,9 +274,10 @@ def train(cfg: TrainConfig, out, resume: bool = False, time_limit_s: float | Non
     lr_at = schedule(cfg.optim, cfg.steps)
     options = ocp.CheckpointManagerOptions(max_to_keep=cfg.keep, enable_async_checkpointing=False)
     with ocp.CheckpointManager(out / "state", options=options) as manager:
-        params, opt_state = fresh_state(cfg)
         start = 0
         latest = manager.latest_step() if resume else None
+        # a resumed run takes only the shapes of its start (its init_from checkpoint is not read again)
+        params, opt_state = fresh_state(cfg if latest is None else dataclasses.replace(cfg, init_from=None))
         if latest is not None:
             target = jax.tree.map(ocp.utils.to_shape_dtype_struct, {"params": params, "opt_state": opt_state})
             restored = manager.restore(latest, args=ocp.args.StandardRestore(target))
