@@ -17,6 +17,7 @@ import pytest
 import stac_jax
 from stac_jax.checkpoint import Model, read_meta
 from stac_jax.eval.synthetic.training import Split
+from stac_jax.model.camera_head import activate_pose
 from stac_jax.model.vggt import CausalVGGT
 from stac_jax.train import losses
 from stac_jax.train.cli import main as cli_main
@@ -63,6 +64,10 @@ def test_training_forward_equals_streaming_and_is_causal(method):
     streamed = _stream(params, frames[0], chunk=2)
     for name, ref in streamed.items():
         np.testing.assert_allclose(np.asarray(getattr(out, name))[0], ref, rtol=2e-4, atol=2e-4, err_msg=name)
+    # the per-iteration poses the loss reads: [It, B, S, 9], the last one activated is the model's output
+    assert out.pose_iters.shape == (MICRO.cam_iterations,) + out.pose_enc.shape
+    np.testing.assert_allclose(np.asarray(activate_pose(out.pose_iters[-1])), np.asarray(out.pose_enc), rtol=1e-6,
+                               atol=1e-6)
     # causality: changing the last chunk leaves the first chunk's outputs unchanged (bit for bit in the scan;
     # the masked pass adds exact zeros of the masked keys), and changes its own
     changed = frames.copy()
