@@ -22,6 +22,11 @@ One update, for B streams and all layers at once, after the chunk's forward pass
 
 Every step takes the batch natively: B is an index axis of the gathers and scatters (steps 1, 3, 4 in
 `_temporal`, no vmap; 2, 5, 6 in voxel.py, retrieval.py, their loops over the row axis R = B·L·H).
+
+The K/V cache is written in place, once everything has read it: steps 1-4 only decide where tokens go, the merge
+reads the evicted tokens from the old cache's slots, and then `write_temporal` gathers the new anchors and writes
+them, the chunk's frames and the retrieved tokens over the old slots (each write consuming the one before, the
+first ordered after the merge), so a donated cache is updated without a copy.
 """
 from __future__ import annotations
 
@@ -54,10 +59,11 @@ class StacState(NamedTuple):
 
 
 class _Temporal(NamedTuple):
-    """Result of the temporal update of B streams (kc/vc [L, B, ...]; every other field B first)."""
+    """Result of the temporal update of B streams, before any K/V is written (anc_at [L, B, ...]; every other
+    field B first). `write_temporal` then writes the cache in place."""
 
-    kc: jnp.ndarray  # [L, B, C, H, D] with the chunk and the new anchors written
-    vc: jnp.ndarray
+    anc_at: jnp.ndarray | None  # [L, B, K, H] old cache slot of each new anchor (None without anchors)
+    frame_at: jnp.ndarray  # [B, T] first cache slot of each chunk frame (-1: invalid frame, written nowhere)
     scores: jnp.ndarray  # [B, L, H, Ct]
     valid: jnp.ndarray  # [B, L, H, Ct] temporal slots in use
     win_slot: jnp.ndarray
@@ -168,13 +174,18 @@ class StacPolicy:
             first_seen = mark_first_seen(first_seen, held_before, store.slot_code, tok_slot, frame_idx, p)
 
         tmp = self._temporal(cache, out, frame_idx, frame_valid, stream_ok, tok_slot, tok_code)
-        kc, vc = tmp.kc, tmp.vc  # [L, B, C, H, D]
         new_bias = jnp.where(tmp.valid, jnp.float32(0.0), jnp.float32(NEG_INF))  # [B, L, H, Ct]
         per_lh = lambda x: jnp.sum(x, axis=tuple(range(1, x.ndim)), dtype=jnp.int32) // lh  # noqa: E731
         stats = {"anchors": per_lh(tmp.valid[..., p + s * p:ct]), "evicted_tokens": per_lh(jnp.isfinite(tmp.ev_score))}
         if store is not None:
             store, retrieved, n_ret, overflow = self._spatial(store, tmp, ijk, has, stream_ok, now, r,
                                                               cache.agg.k, cache.agg.v)
+        # The merge has read the evicted tokens from the old cache: now the chunk and the anchors are written
+        # into it in place (ordered after the merge by `store.n_g`, which the merge computes last).
+        after = None if store is None else store.n_g
+        kc = write_temporal(cache.agg.k, out.agg_k, tmp.anc_at, tmp.frame_at, p + s * p, after)  # [L, B, C, H, D]
+        vc = write_temporal(cache.agg.v, out.agg_v, tmp.anc_at, tmp.frame_at, p + s * p, after)
+        if store is not None:
             rk, rv, rbias, source = retrieved
             first = jnp.min(jnp.where(frame_valid, frame_idx, jnp.iinfo(jnp.int32).max), axis=1)  # [B]
             n_revisit = count_revisits(first_seen, source, first - o.revisit_frames)
@@ -217,12 +228,13 @@ class StacPolicy:
 
     def _temporal(self, cache, out, frame_idx, frame_valid, stream_ok, tok_slot, tok_code) -> _Temporal:
         """Scores, window ring, anchors and eviction of B streams at once (no vmap: the batch is an index axis
-        of every gather and scatter). kc/vc [L, B, C, H, D] are read where tokens leave or stay and written
-        where the chunk and the new anchors go; candidates and evicted tokens are gathered straight from them
-        (no per-head transposed copy of the candidates). Invalid frames write nothing and displace nothing."""
+        of every gather and scatter). Writes no K/V: it says where the chunk's frames and the new anchors go
+        (`frame_at`, `anc_at`) and which old slots are evicted (`ev_row`); candidates and evicted tokens are
+        addressed as slots of the old cache (no copy of them). Invalid frames write nothing and displace
+        nothing."""
         o = self.o
-        kc, vc, bias, ext = cache.agg.k, cache.agg.v, cache.agg.bias, cache.extra
-        lyr, b, c, hd = kc.shape[0], kc.shape[1], kc.shape[2], kc.shape[3]
+        bias, ext = cache.agg.bias, cache.extra
+        lyr, b, c, hd = cache.agg.k.shape[:4]
         t = frame_idx.shape[1]
         n = tok_slot.shape[1]
         p = n // t  # tokens per frame
@@ -288,27 +300,13 @@ class StacPolicy:
         ev_at = take(cand_bc, ev)  # [B, L, H, Nev] cache slots of the evicted tokens
         ev_row = ((li.reshape(1, lyr, 1, 1) * b + bi) * c + ev_at) * hd + hi.reshape(1, 1, hd, 1)
 
-        # The new temporal region, built in ONE gather per array (no in-place update: the anchors and evicted
-        # tokens are read from slots the chunk overwrites, and an in-place write makes XLA copy the whole cache
-        # first): slot c of [0, Ct) takes the chunk token written there, else the old slot src[l, b, c, h]
-        # (itself for the reference/window slots, the chosen candidate's slot for the anchor slots). The
-        # retrieved region [Ct, C) is carried over here and rewritten by the retrieval.
+        # Where the K/V go (written in place by `write_temporal`, after every read of the old cache): each valid
+        # chunk frame to its reference/ring slots, each anchor slot from its chosen candidate's old slot.
         b2 = jnp.arange(b)[:, None]
-        tok_at = jnp.full((b, ct), -1, jnp.int32).at[b2, dest].set(jnp.arange(n, dtype=jnp.int32)[None],
-                                                                   mode="drop")  # [B, Ct] chunk token or -1
-        src = jnp.broadcast_to(jnp.arange(ct, dtype=jnp.int32)[None, None, :, None], (lyr, b, ct, hd))
+        frame_at = jnp.where(frame_valid, jnp.where(frame_idx == 0, 0, p + ((frame_idx - 1) % s) * p), -1)
+        anc_at = None
         if k_anc > 0:
             anc_at = jnp.transpose(take(cand_bc, keep), (1, 0, 3, 2))  # [L, B, K, H] cache slots of the anchors
-            src = jnp.concatenate([src[:, :, :a0], anc_at], axis=2)
-        lix, bix, hix = li.reshape(lyr, 1, 1, 1), bi.reshape(1, b, 1, 1), hi.reshape(1, 1, 1, hd)
-        from_new = (tok_at >= 0)[None, :, :, None, None]
-        new_at = jnp.broadcast_to(jnp.maximum(tok_at, 0)[None, :, :, None], src.shape)
-
-        def rebuilt(old, new):  # old [L, B, C, H, D], new [L, B, N, H, D] -> [L, B, C, H, D]
-            region = jnp.where(from_new, new[lix, bix, new_at, hix].astype(old.dtype), old[lix, bix, src, hix])
-            return jnp.concatenate([region, old[:, :, ct:]], axis=2)
-
-        kc, vc = rebuilt(kc, out.agg_k), rebuilt(vc, out.agg_v)
         scores = scores.at[b2, :, :, dest].set(jnp.transpose(s_new, (0, 3, 1, 2)), mode="drop")
         valid = valid.at[b2, :, :, dest].set(True, mode="drop")
         win_dst = jnp.where(is_ref | ~fv, s * p, win_pos)
@@ -321,7 +319,7 @@ class StacPolicy:
             anc_slot = jnp.where(keep_ok, take(cand_slot, keep), -1)
             anc_code = jnp.where(keep_ok, take(cand_code, keep), -1)
         rng = jnp.where(ok[:, None], rng, ext.rng)
-        return _Temporal(kc, vc, scores, valid, win_slot, win_code, anc_slot, anc_code, rng,
+        return _Temporal(anc_at, frame_at, scores, valid, win_slot, win_code, anc_slot, anc_code, rng,
                          ev_row, ev_score, ev_slot, ev_code)
 
     def _spatial(self, store, tmp: _Temporal, ijk, has, stream_ok, now, r, old_k, old_v):
@@ -387,6 +385,43 @@ class StacPolicy:
         out["kv_bytes_allocated"] = runtime + out["voxel_bytes_allocated"]
         out["device_bytes"] = cache_device_bytes(cache) // int(cache.frames_seen.shape[0])  # this stream's share
         return out
+
+
+def _ordered_after(x, after):
+    """x, unchanged, but computed after `after` (a [B] count that is never negative) in XLA's order: the
+    data dependency lets XLA write the cache in place after every read of the old one instead of copying it."""
+    if after is None:
+        return x
+    return jnp.where(jnp.any(after < 0), jnp.zeros((), x.dtype), x)
+
+
+def write_temporal(kv, new, anc_at, frame_at, a0: int, after=None):
+    """The temporal region of one cache array after the step, written IN PLACE (a donated cache is not copied).
+
+    kv [L, B, C, H, D] the cache before the step; new [L, B, N, H, D] the chunk's K or V (N = T * P); anc_at
+    [L, B, K, H] the old slot each anchor slot [a0, a0 + K) takes (None: no anchors); frame_at [B, T] the first
+    slot of each chunk frame's P slots (-1: the frame is not written); after: see `_ordered_after` (None when
+    nothing else reads the old cache). The anchors are gathered first, then every write consumes the previous
+    one, so XLA orders the reads before the writes."""
+    lyr, b, _, hd, _ = kv.shape
+    t = frame_at.shape[1]
+    p = new.shape[2] // t
+    if anc_at is not None:
+        li = jnp.arange(lyr)[:, None, None, None]
+        bi = jnp.arange(b)[None, :, None, None]
+        hi = jnp.arange(hd)[None, None, None, :]
+        anchors = _ordered_after(kv[li, bi, anc_at, hi], after)  # [L, B, K, H, D]
+        kv = jax.lax.dynamic_update_slice_in_dim(kv, anchors, a0, axis=2)
+        after = None
+    for bj in range(b):
+        for ti in range(t):
+            start = frame_at[bj, ti]
+            at = (0, bj, jnp.maximum(start, 0), 0, 0)
+            frame = _ordered_after(new[:, bj:bj + 1, ti * p:(ti + 1) * p].astype(kv.dtype), after)
+            after = None
+            kept = jax.lax.dynamic_slice(kv, at, frame.shape)
+            kv = jax.lax.dynamic_update_slice(kv, jnp.where(start >= 0, frame, kept), at)
+    return kv
 
 
 def mark_first_seen(first_seen, code_before, code_after, tok_slot, frame_idx, p: int):
