@@ -1,4 +1,5 @@
-"""The compiled STAC update allocates no copy of the voxel store (issue 12: memory that follows use).
+"""The compiled STAC update allocates no copy of the voxel store or of the K/V cache (issue 12: memory that
+follows use).
 
 XLA's own accounting of the compiled step (`memory_analysis().temp_size_in_bytes`, compile only, no data) must
 not grow with the store's capacity V: a select, sort or copy of the whole store per step would add about its
@@ -107,3 +108,29 @@ def test_update_writes_the_kv_cache_in_place():
     assert kv_big - kv_small > 0
     assert temp_big - temp_small <= 0.1 * (kv_big - kv_small), (
         f"temporaries grew by {temp_big - temp_small} B for {kv_big - kv_small} B more K/V cache")
+
+
+def _step_temp_and_cache_bytes(window_frames: int) -> tuple[int, int]:
+    from stac_jax.checkpoint import param_shapes
+    from stac_jax.step import make_policy, make_step
+
+    mode = CameraCacheMode.PER_ITERATION
+    policy = make_policy(CFG, stac_jax.CacheConfig.stac(window_frames=window_frames, max_voxels=64), mode,
+                         jnp.float32)
+    shape = StreamShape(1, T, HH, WW)
+    step = make_step(CFG, policy, shape, jnp.float32, mode)
+    cache = jax.eval_shape(lambda: policy.init(shape))
+    frames = jax.ShapeDtypeStruct((1, T, HH, WW, 3), jnp.float32)
+    compiled = step.lower(param_shapes(CFG, stacked=True), cache, frames).compile()
+    kv = sum(x.size * jnp.dtype(x.dtype).itemsize for x in (cache.agg.k, cache.agg.v))
+    return compiled.memory_analysis().temp_size_in_bytes, kv
+
+
+def test_stream_step_writes_the_kv_cache_in_place():
+    # The same in the whole jitted step (forward + update, cache donated): the forward's attention reads the cache
+    # too, and the update's writes must come after those reads without a copy (measured before the change: the
+    # step's temporaries grew by 0.64 MB for 0.62 MB more cache; after: by 0.02 MB).
+    temp_small, kv_small = _step_temp_and_cache_bytes(4)
+    temp_big, kv_big = _step_temp_and_cache_bytes(16)
+    assert temp_big - temp_small <= 0.1 * (kv_big - kv_small), (
+        f"step temporaries grew by {temp_big - temp_small} B for {kv_big - kv_small} B more K/V cache")
