@@ -83,12 +83,12 @@ def test_update_temporaries_do_not_grow_with_the_store_16_bit(dtype):
     assert temp <= 0.05 * store, f"temporaries grew by {temp} B for {store} B more store"
 
 
-def _temp_and_cache_bytes(window_frames: int) -> tuple[int, int]:
+def _temp_and_cache_bytes(window_frames: int, dtype) -> tuple[int, int]:
     policy = StacPolicy(CFG, stac_jax.CacheConfig.stac(window_frames=window_frames, max_voxels=64),
-                        CameraCacheMode.PER_ITERATION, jnp.float32)
+                        CameraCacheMode.PER_ITERATION, dtype)
     shape = StreamShape(1, T, HH, WW)
     cache = jax.eval_shape(lambda: policy.init(shape))
-    out = _fake_out(CFG, cache, jnp.float32)
+    out = _fake_out(CFG, cache, dtype)
     fi = jax.ShapeDtypeStruct((1, T), jnp.int32)
 
     def update(c, o, f):
@@ -103,8 +103,11 @@ def test_update_writes_the_kv_cache_in_place():
     # A longer window adds cache slots the chunk does not touch (chunk 4 < window 16): the step's temporaries must
     # not follow them. Before the writes were ordered after the merge's reads (stac.write_temporal), XLA kept a
     # copy of the whole donated K/V cache: its temporaries grew by about the cache's growth.
-    temp_small, kv_small = _temp_and_cache_bytes(4)
-    temp_big, kv_big = _temp_and_cache_bytes(16)
+    # float32 only: on the CPU a 16-bit cache is still copied once, as float32, by the merge's row gathers inside
+    # its loops (XLA's CPU backend gathers 16-bit floats in float32: bench/RESULTS.md, session 6); GPUs gather
+    # them natively
+    temp_small, kv_small = _temp_and_cache_bytes(4, jnp.float32)
+    temp_big, kv_big = _temp_and_cache_bytes(16, jnp.float32)
     assert kv_big - kv_small > 0
     assert temp_big - temp_small <= 0.1 * (kv_big - kv_small), (
         f"temporaries grew by {temp_big - temp_small} B for {kv_big - kv_small} B more K/V cache")
