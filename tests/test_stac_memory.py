@@ -47,9 +47,13 @@ def _fake_out(cfg, cache, dtype) -> FakeOut:
                    sds((1, T, HH, WW), jnp.float32), cam, cam)
 
 
-def _temp_and_store_bytes(voxels: int, dtype) -> tuple[int, int]:
-    policy = StacPolicy(CFG, stac_jax.CacheConfig.stac(max_voxels=voxels, store_budget_bytes=1 << 50),
-                        CameraCacheMode.PER_ITERATION, dtype)
+def _nbytes(arrays) -> int:
+    return sum(x.size * jnp.dtype(x.dtype).itemsize for x in jax.tree.leaves(arrays))
+
+
+def _compiled_update(dtype, **options):
+    """(temporaries in bytes of the compiled, cache-donated update, the abstract cache) for these StacOptions."""
+    policy = StacPolicy(CFG, stac_jax.CacheConfig.stac(**options), CameraCacheMode.PER_ITERATION, dtype)
     shape = StreamShape(1, T, HH, WW)
     cache = jax.eval_shape(lambda: policy.init(shape))
     out = _fake_out(CFG, cache, dtype)
@@ -59,8 +63,12 @@ def _temp_and_store_bytes(voxels: int, dtype) -> tuple[int, int]:
         return policy.update(c, o, f, jnp.ones(f.shape, bool), shape)
 
     compiled = jax.jit(update, donate_argnums=(0,)).lower(cache, out, fi).compile()
-    store = sum(x.size * jnp.dtype(x.dtype).itemsize for x in jax.tree.leaves(cache.extra.store))
-    return compiled.memory_analysis().temp_size_in_bytes, store
+    return compiled.memory_analysis().temp_size_in_bytes, cache
+
+
+def _temp_and_store_bytes(voxels: int, dtype) -> tuple[int, int]:
+    temp, cache = _compiled_update(dtype, max_voxels=voxels, store_budget_bytes=1 << 50)
+    return temp, _nbytes(cache.extra.store)
 
 
 def _growth(dtype) -> tuple[int, int]:
@@ -84,19 +92,8 @@ def test_update_temporaries_do_not_grow_with_the_store_16_bit(dtype):
 
 
 def _temp_and_cache_bytes(window_frames: int, dtype) -> tuple[int, int]:
-    policy = StacPolicy(CFG, stac_jax.CacheConfig.stac(window_frames=window_frames, max_voxels=64),
-                        CameraCacheMode.PER_ITERATION, dtype)
-    shape = StreamShape(1, T, HH, WW)
-    cache = jax.eval_shape(lambda: policy.init(shape))
-    out = _fake_out(CFG, cache, dtype)
-    fi = jax.ShapeDtypeStruct((1, T), jnp.int32)
-
-    def update(c, o, f):
-        return policy.update(c, o, f, jnp.ones(f.shape, bool), shape)
-
-    compiled = jax.jit(update, donate_argnums=(0,)).lower(cache, out, fi).compile()
-    kv = sum(x.size * jnp.dtype(x.dtype).itemsize for x in (cache.agg.k, cache.agg.v))
-    return compiled.memory_analysis().temp_size_in_bytes, kv
+    temp, cache = _compiled_update(dtype, window_frames=window_frames, max_voxels=64)
+    return temp, _nbytes((cache.agg.k, cache.agg.v))
 
 
 def test_update_writes_the_kv_cache_in_place():
@@ -125,8 +122,7 @@ def _step_temp_and_cache_bytes(window_frames: int) -> tuple[int, int]:
     cache = jax.eval_shape(lambda: policy.init(shape))
     frames = jax.ShapeDtypeStruct((1, T, HH, WW, 3), jnp.float32)
     compiled = step.lower(param_shapes(CFG, stacked=True), cache, frames).compile()
-    kv = sum(x.size * jnp.dtype(x.dtype).itemsize for x in (cache.agg.k, cache.agg.v))
-    return compiled.memory_analysis().temp_size_in_bytes, kv
+    return compiled.memory_analysis().temp_size_in_bytes, _nbytes((cache.agg.k, cache.agg.v))
 
 
 def test_stream_step_writes_the_kv_cache_in_place():
