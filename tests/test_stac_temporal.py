@@ -21,10 +21,11 @@ def _strict_jax():
         yield
 
 
-def _candidates(rng, density):
+def _candidates(rng, density, odd=np.nan):
     scores = rng.integers(0, 4, (L, H, M)).astype(np.float32)  # integer scores: many ties
     scores[0, 0, :4] = [0.0, -0.0, 0.0, -0.0]
-    scores[1, 2, 3] = np.nan
+    if odd is not None:
+        scores[1, 2, 3] = odd
     valid = rng.random((L, H, M)) < density
     return scores, valid
 
@@ -53,12 +54,15 @@ def test_decay_scores_rejects_bad_input():
         tp.decay_scores(jnp.zeros((H, M)), jnp.zeros((H, M)), 0.9)
 
 
+# No odd score and >= k valid candidates per row take the float32 top_k; NaN / -inf scores or fewer than k valid
+# ones take the int32-key path (temporal._top_k_keep): both must equal the reference
+@pytest.mark.parametrize("odd", [np.nan, -np.inf, None], ids=["nan", "-inf", "finite"])
 @pytest.mark.parametrize("k", [0, 7, M])
 @pytest.mark.parametrize("seed", range(4))
-def test_top_k_matches_reference(k, seed):
+def test_top_k_matches_reference(k, seed, odd):
     rng = np.random.default_rng(seed)
     for density in (0.15, 0.6, 1.0):  # fewer than k valid, more, all
-        scores, valid = _candidates(rng, density)
+        scores, valid = _candidates(rng, density, odd)
         keep, keep_valid, evict, evict_valid = tp.select_anchors(
             jnp.asarray(scores), jnp.asarray(valid), k)
         keep_r, evict_r = select_anchors_ref(scores, valid, k)
