@@ -13,7 +13,8 @@ holds that many, cycling over a fixed set so nothing is evicted once warm).
 `--collapse` runs the room, collapse and spread scenes side by side in this one process (`--scenes` picks a subset;
 `--interleave` runs step i of every scene before step i+1, so a shared machine's load hits every scene alike).
 `--capacity-x K` also runs the room scene with K× the budget (capacity independence).
-`--forward` also times the forward pass of a chunk of a random model of the same size (`--layers` aggregator
+`--scores random` draws every key's attention column sum at random (uniform: all equal, so every anchor score
+ties, the selection's easiest case). `--forward` also times the forward pass of a chunk of a random model of the same size (`--layers` aggregator
 layers; random parameters from `jax.eval_shape` + a fast random init; jitted, compile excluded, median of
 `--forward-reps` runs), after the update runs, and prints update / forward (wall and process CPU time).
 `--baseline DIR` loads another checkout's `stac_jax/cache` (e.g. `git archive <commit> stac_jax | tar -x -C DIR`)
@@ -96,14 +97,18 @@ def scene_points(scene: str, frame: int, height: int, width: int, lap: int, voxe
     return out
 
 
-def synth_out(cfg: ModelConfig, cache, frame0, t, height, width, scene, lap, voxel, n_spread, dtype, key):
+def synth_out(cfg: ModelConfig, cache, frame0, t, height, width, scene, lap, voxel, n_spread, dtype, key,
+              scores: str = "uniform"):
     L, H, D = cfg.depth, cfg.num_heads, cfg.head_dim
     n = t * cfg.tokens_per_frame(height, width)
     c = cache.agg.k.shape[2]
     kk, kv = jax.random.split(key)
     k = jax.random.normal(kk, (L, 1, n, H, D), dtype)
     v = jax.random.normal(kv, (L, 1, n, H, D), dtype)
-    colsum = jnp.full((L, 1, H, c + n), 1.0 / 64, jnp.float32)  # uniform attention mass
+    if scores == "random":  # every key a different attention mass, as a real model's (mean 1/64)
+        colsum = jax.random.uniform(jax.random.fold_in(key, 7), (L, 1, H, c + n), jnp.float32, 0.0, 2.0 / 64)
+    else:  # uniform attention mass: every score ties (the anchor selection's easiest case)
+        colsum = jnp.full((L, 1, H, c + n), 1.0 / 64, jnp.float32)
     pts = np.stack([scene_points(scene, frame0 + i, height, width, lap, voxel, n_spread) for i in range(t)])[None]
     conf = jnp.full((1, t, height, width), 5.0, jnp.float32)
     hc, dc = cfg.cam_heads, 2 * cfg.embed_dim // cfg.cam_heads
@@ -181,7 +186,7 @@ def scene_steps(cfg, args, scene: str, budget_bytes: int, impl: str = "this"):
         frame0 = i * args.chunk
         key, sub = jax.random.split(key)
         out = synth_out(cfg, cache, frame0, args.chunk, args.height, args.width, scene, args.lap,
-                        opts.stac_options.voxel_size, n_spread, dtype, sub)
+                        opts.stac_options.voxel_size, n_spread, dtype, sub, args.scores)
         jax.block_until_ready(out)
         fi = jnp.arange(frame0, frame0 + args.chunk, dtype=jnp.int32)[None]
         if i == 0:
@@ -283,6 +288,8 @@ def main():
     ap.add_argument("--heads", type=int, default=16, help="heads H (released: 16; head dim stays 64)")
     ap.add_argument("--size", default="392x518", help="frame HxW (released: 392x518)")
     ap.add_argument("--lap", type=int, default=300, help="frames per orbit of the room")
+    ap.add_argument("--scores", choices=["uniform", "random"], default="uniform",
+                    help="column sums of the synthetic attention: uniform (every score ties) or random per key")
     ap.add_argument("--out", default=os.path.join(ROOT, "bench", "out", "stac_update.json"))
     args = ap.parse_args()
     args.height, args.width = (int(x) for x in args.size.split("x"))
@@ -308,7 +315,7 @@ def main():
         jobs = [j + ("this",) for j in jobs]
     runs = run_scenes(cfg, args, jobs)
     result = dict(config=dict(L=cfg.depth, H=cfg.num_heads, D=cfg.head_dim, height=args.height, width=args.width,
-                              chunk=args.chunk, dtype=args.dtype, steps=args.steps),
+                              chunk=args.chunk, dtype=args.dtype, steps=args.steps, scores=args.scores),
                   runs=runs, machine=dict(cpus=os.cpu_count(), platform=platform.platform(), jax=jax.__version__,
                                           shared=True))
     if args.forward:
