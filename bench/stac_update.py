@@ -14,7 +14,8 @@ holds that many, cycling over a fixed set so nothing is evicted once warm).
 `--interleave` runs step i of every scene before step i+1, so a shared machine's load hits every scene alike).
 `--capacity-x K` also runs the room scene with K× the budget (capacity independence).
 `--scores random` draws every key's attention column sum at random (uniform: all equal, so every anchor score
-ties, the selection's easiest case). `--forward` also times the forward pass of a chunk of a random model of the same size (`--layers` aggregator
+ties, the selection's easiest case).
+`--forward` also times the forward pass of a chunk of a random model of the same size (`--layers` aggregator
 layers; random parameters from `jax.eval_shape` + a fast random init; jitted, compile excluded, median of
 `--forward-reps` runs), after the update runs, and prints update / forward (wall and process CPU time).
 `--baseline DIR` loads another checkout's `stac_jax/cache` (e.g. `git archive <commit> stac_jax | tar -x -C DIR`)

@@ -24,9 +24,9 @@ Every step takes the batch natively: B is an index axis of the gathers and scatt
 `_temporal`, no vmap; 2, 5, 6 in voxel.py, retrieval.py, their loops over the row axis R = B·L·H).
 
 The K/V cache is written in place, once everything has read it: steps 1-4 only decide where tokens go, the merge
-reads the evicted tokens from the old cache's slots, and then `write_temporal` gathers the new anchors and writes
-them, the chunk's frames and the retrieved tokens over the old slots (each write consuming the one before, the
-first ordered after the merge), so a donated cache is updated without a copy.
+reads the evicted tokens from the old cache's slots, then `write_temporal` gathers the new anchors and writes them
+and the chunk's frames over the old slots (each write consuming the one before, the first ordered after the
+merge), and the retrieved tokens go over [Ct, C) last, so a donated cache is updated without a copy.
 """
 from __future__ import annotations
 
@@ -303,7 +303,8 @@ class StacPolicy:
         # Where the K/V go (written in place by `write_temporal`, after every read of the old cache): each valid
         # chunk frame to its reference/ring slots, each anchor slot from its chosen candidate's old slot.
         b2 = jnp.arange(b)[:, None]
-        frame_at = jnp.where(frame_valid, jnp.where(frame_idx == 0, 0, p + ((frame_idx - 1) % s) * p), -1)
+        first_dest = dest[:, ::p]  # [B, T] slot of each frame's first token (c: invalid frame)
+        frame_at = jnp.where(first_dest < c, first_dest, -1)
         anc_at = None
         if k_anc > 0:
             anc_at = jnp.transpose(take(cand_bc, keep), (1, 0, 3, 2))  # [L, B, K, H] cache slots of the anchors

@@ -120,7 +120,8 @@ def _order_candidates(rank_key, valid, k: int, mode: SelectionMode = SelectionMo
     """The selection given the keys: rank_key, valid [..., M] -> (keep_idx, keep_valid, evict_idx,
     evict_valid) as `select_anchors` returns them (any number of leading axes). TOP_K: rank_key are the
     scores, ranked by `lax.top_k` (`_top_k_keep`), valid candidates first, then (where fewer than k are valid)
-    invalid ones (top_k puts equal keys in index order); the evicted list is a stable partition by counting. RANDOM: a 3-key sort (valid first, key, index). Both give the same order."""
+    invalid ones (top_k puts equal keys in index order); the evicted list is a stable partition by counting.
+    RANDOM: a 3-key sort (valid first, key, index). Both give the same order."""
     ax = rank_key.ndim - 1
     M = rank_key.shape[-1]
     iota = jax.lax.broadcasted_iota(jnp.int32, rank_key.shape, ax)
