@@ -28,8 +28,9 @@ Design, all fixed-shape and jittable:
   with cumulative weight `Z` and token count `n`, and a buffer `E` of evicted tokens that have
   not been merged. Tokens of one call are processed in index order within each voxel; voxels
   are independent. The batch is folded into the row axis (no vmap of the loops); the state of a
-  block of voxel groups is gathered once, looped over on that small block, and scattered once
-  (see `merge_tokens`), so the cost follows the tokens merged, not the capacity.
+  block of voxel groups (all but the buffer's keys and values, written in place) is gathered once,
+  looped over on that small block, and scattered once (see `merge_tokens`), so the cost follows the
+  tokens merged, not the capacity.
 
 Counting rule for `dropped`: it counts tokens, once each, at `assign_slots` time (one voxel
 assignment serves every layer and head): tokens refused because the table was full (DROP_NEW),
@@ -583,7 +584,17 @@ def _mix(za: jax.Array, a: jax.Array, wb: jax.Array, b: jax.Array) -> jax.Array:
     return (za[..., None] * a + wb[..., None] * b) / (za + wb)[..., None]
 
 
-def _aggregate(Ek, Ev, Es, Enrm, Gk, Gv, Gz, Gn, Gs, Gnrm, Gval, weighting: MergeWeighting):
+def _wsum(w: jax.Array, x: jax.Array) -> jax.Array:
+    """w [A, K], x [A, K, D] -> [A, D]: sum_k w x, as a batched matrix product (float32 accumulation)."""
+    return jnp.einsum("ak,akd->ad", w, x, precision=jax.lax.Precision.HIGHEST)
+
+
+def _bdots(x: jax.Array, y: jax.Array) -> jax.Array:
+    """x [A, K, D], y [A, D] -> [A, K] dot products, as a batched matrix product."""
+    return jnp.einsum("akd,ad->ak", x, y, precision=jax.lax.Precision.HIGHEST)
+
+
+def _aggregate(Ek, Ev, Es, Gk, Gv, Gz, Gn, Gs, Gnrm, Gval, weighting: MergeWeighting):
     """Steps 3)-5) of Algorithm 1 for groups whose buffer is full ("..." = [A] groups, every one aggregating):
     aggregate the buffer around its pivot, re-merge if G is full, insert the aggregate. Returns the new
     (Gk, Gv, Gz, Gn, Gs, Gnrm, Gval)."""
@@ -593,23 +604,27 @@ def _aggregate(Ek, Ev, Es, Enrm, Gk, Gv, Gz, Gn, Gs, Gnrm, Gval, weighting: Merg
     iota_e = jax.lax.broadcasted_iota(jnp.int32, Es.shape, Es.ndim - 1)
     # 3) the buffer (all E entries valid here) around its highest-scored pivot (first on ties)
     oh_q = iota_e == _first_argmax(Es)[..., None]
-    kq = _pick(Ek, oh_q)
-    om = _weight(_cos(_dots(Ek, kq), Enrm, _pick(Enrm, oh_q)[..., None]), weighting)  # [..., E]
+    f_q = oh_q.astype(jnp.float32)
+    kq = _wsum(f_q, Ek)
+    Enrm = _norm(Ek)
+    om = _weight(_cos(_bdots(Ek, kq), Enrm, _pick(Enrm, oh_q)[..., None]), weighting)  # [..., E]
     z_new = jnp.sum(om, axis=-1)
-    k_new = jnp.sum(om[..., None] * Ek, axis=-2) / z_new[..., None]
-    v_new = jnp.sum(om[..., None] * Ev, axis=-2) / z_new[..., None]
+    k_new = _wsum(om, Ek) / z_new[..., None]
+    v_new = _wsum(om, Ev) / z_new[..., None]
     s_new = _pick(Es, oh_q)
     # 4) full G: fold the lowest-Z representative l into its most similar other one p2
     remerge = jnp.all(Gval, axis=-1)
     oh_l = iota_g == _first_argmax(jnp.where(Gval, -Gz, neg_inf))[..., None]
-    kl, zl = _pick(Gk, oh_l), _pick(Gz, oh_l)
-    cos_l = jnp.where(Gval & ~oh_l, _cos(_dots(Gk, kl), Gnrm, _pick(Gnrm, oh_l)[..., None]), neg_inf)
+    f_l = oh_l.astype(jnp.float32)
+    kl, zl = _wsum(f_l, Gk), _pick(Gz, oh_l)
+    cos_l = jnp.where(Gval & ~oh_l, _cos(_bdots(Gk, kl), Gnrm, _pick(Gnrm, oh_l)[..., None]), neg_inf)
     cos_2 = jnp.max(cos_l, axis=-1)
     oh_2 = iota_g == jnp.min(jnp.where(cos_l == cos_2[..., None], iota_g, G), axis=-1)[..., None]
+    f_2 = oh_2.astype(jnp.float32)
     w_hat = zl if weighting is MergeWeighting.UNIFORM else zl * jnp.exp(cos_2 - 1.0)
     z2 = _pick(Gz, oh_2)
-    rk = _mix(z2, _pick(Gk, oh_2), w_hat, kl)
-    rv = _mix(z2, _pick(Gv, oh_2), w_hat, _pick(Gv, oh_l))
+    rk = _mix(z2, _wsum(f_2, Gk), w_hat, kl)
+    rv = _mix(z2, _wsum(f_2, Gv), w_hat, _wsum(f_l, Gv))
     at_2 = oh_2 & remerge[..., None]
     Gval = Gval & ~(oh_l & remerge[..., None])  # pop l
     # 5) the aggregate goes into the lowest free slot
@@ -626,26 +641,34 @@ def _aggregate(Ek, Ev, Es, Enrm, Gk, Gv, Gz, Gn, Gs, Gnrm, Gval, weighting: Merg
     return Gk, Gv, Gz, Gn, Gs, Gnrm, Gval | at_new
 
 
-def _merge_step(st: dict, km, vm, kn, sm, active, lam, weighting: MergeWeighting, agg_parts: int = 8) -> dict:
-    """Algorithm 1 for ONE incoming token per voxel group, vectorized over groups ("..." = [R, S]).
+def _merge_step(st: dict, e_kv, e_row, km, vm, kn, sm, active, lam, weighting: MergeWeighting, value_dtype,
+                agg_parts: int = 8):
+    """Algorithm 1 for ONE incoming token per voxel group, vectorized over groups ("..." = the block's [S, R]).
 
     st: the gathered block state, float32 / bool / int32: g_k, g_v [..., G, D], g_z, g_n, g_score, g_nrm
-    (clamped key norms), g_valid [..., G]; e_k, e_v [..., E, D], e_score, e_nrm [..., E], e_len [...] (the
-    buffer is a prefix of that length). km, vm [..., D] the incoming token, kn [...] its clamped key norm,
-    sm [...] its score, active [...] bool (a token is there).
+    (clamped key norms), g_valid [..., G]; e_score [..., E], e_len [...] (the buffer is a prefix of that
+    length). e_kv: the store's buffer keys / values (e_k, e_v) [R*V, E, D] in its storage dtype, and e_row
+    [...] each group's row in them: the buffer's D-wide entries are never gathered into the block state but
+    written in place (an appended token) and read only by the aggregation. km, vm [..., D] the incoming token,
+    kn [...] its clamped key norm, sm [...] its score, active [...] bool (a token is there).
+    Returns (st, e_kv).
 
     The work per group and step follows what the step does, not the G + E entries a group holds: the
     D-wide entries are read and written one row at a time (a gather of the best representative, scatters of
     the merged representative and of the appended buffer entry); only the cosines read all G keys. The
     aggregation (steps 3-5, D-wide over E and G) runs only for the groups whose buffer fills on this step:
     they are listed and processed ceil(groups / agg_parts) at a time (as many passes as needed: the cost follows
-    the groups that aggregate), each pass gathering their state, aggregating, and scattering it back.
+    the groups that aggregate), each pass gathering their buffer and state, aggregating, and scattering the
+    state back. An appended entry is stored rounded to the store's dtype at once; it is a token of that dtype
+    already (`kv_value_dtype`), so nothing is lost.
     """
     Gk, Gv, Gz, Gn, Gs, Gnrm, Gval = (st[x] for x in ("g_k", "g_v", "g_z", "g_n", "g_score", "g_nrm", "g_valid"))
-    Ek, Ev, Es, Enrm, e_len = (st[x] for x in ("e_k", "e_v", "e_score", "e_nrm", "e_len"))
+    Es, e_len = st["e_score"], st["e_len"]
+    Ek_all, Ev_all = e_kv  # [R*V, E, D] the store's buffers (storage dtype), written in place
     G, E = Gval.shape[-1], Es.shape[-1]
     grp = Gval.shape[:-1]  # [R, S]
     Q = math.prod(grp)
+    RV = Ek_all.shape[0]
     neg_inf = jnp.float32(-jnp.inf)
     iota_g = jax.lax.broadcasted_iota(jnp.int32, Gval.shape, Gval.ndim - 1)
     iota_e = jax.lax.broadcasted_iota(jnp.int32, Es.shape, Es.ndim - 1)
@@ -675,11 +698,10 @@ def _merge_step(st: dict, km, vm, kn, sm, active, lam, weighting: MergeWeighting
     # 2) Otherwise append to the buffer at position e_len.
     append = active & ~do_merge
     at_e = (iota_e == e_len[..., None]) & append[..., None]  # [..., E]
-    dst_e = jnp.where(flat(append), flat(e_len), E)
-    Ek = flat(Ek).at[qi, dst_e].set(flat(km), mode="drop").reshape(Ek.shape)
-    Ev = flat(Ev).at[qi, dst_e].set(flat(vm), mode="drop").reshape(Ev.shape)
+    dst_row = jnp.where(flat(append), flat(e_row), RV)  # out of range: no write
+    Ek_all = Ek_all.at[dst_row, flat(e_len)].set(encode_kv(flat(km), value_dtype, Ek_all.dtype), mode="drop")
+    Ev_all = Ev_all.at[dst_row, flat(e_len)].set(encode_kv(flat(vm), value_dtype, Ev_all.dtype), mode="drop")
     Es = jnp.where(at_e, sm[..., None], Es)
-    Enrm = jnp.where(at_e, kn[..., None], Enrm)
     do_agg = append & (e_len + 1 == E)
     e_len = jnp.where(do_agg, 0, e_len + append.astype(jnp.int32))
 
@@ -688,24 +710,27 @@ def _merge_step(st: dict, km, vm, kn, sm, active, lam, weighting: MergeWeighting
     n_agg = jnp.sum(do_agg, dtype=jnp.int32)
     todo = jnp.nonzero(flat(do_agg), size=Q, fill_value=Q)[0].astype(jnp.int32)  # aggregating groups first
     todo = jnp.concatenate([todo, jnp.full((A,), Q, jnp.int32)])
-    e_state = tuple(flat(x) for x in (Ek, Ev, Es, Enrm))
+    Es_flat, e_row_flat = flat(Es), flat(e_row)
 
     def agg_pass(carry):
         i, g = carry
         idx = jax.lax.dynamic_slice_in_dim(todo, i * A, A)  # [A], Q = padding
         src = jnp.minimum(idx, Q - 1)
-        out = _aggregate(*(x[src] for x in e_state), *(x[src] for x in g), weighting=weighting)
+        rows = e_row_flat[src]
+        Ek, Ev = (decode_kv(x[rows], value_dtype).astype(jnp.float32) for x in (Ek_all, Ev_all))
+        out = _aggregate(Ek, Ev, Es_flat[src], *(x[src] for x in g), weighting=weighting)
         return i + 1, tuple(x.at[idx].set(y, mode="drop") for x, y in zip(g, out))
 
     g_flat = tuple(flat(x) for x in (Gk, Gv, Gz, Gn, Gs, Gnrm, Gval))
     _, g_flat = jax.lax.while_loop(lambda c: c[0] * A < n_agg, agg_pass, (jnp.zeros((), jnp.int32), g_flat))
     Gk, Gv, Gz, Gn, Gs, Gnrm, Gval = (x.reshape(grp + x.shape[1:]) for x in g_flat)
     return dict(g_k=Gk, g_v=Gv, g_z=Gz, g_n=Gn, g_score=Gs, g_nrm=Gnrm, g_valid=Gval,
-                e_k=Ek, e_v=Ev, e_score=Es, e_nrm=Enrm, e_len=e_len)
+                e_score=Es, e_len=e_len), (Ek_all, Ev_all)
 
 
 _MERGE_FIELDS = _ENTRY_FIELDS
 _FLOAT_FIELDS = ("g_k", "g_v", "e_k", "e_v")
+_BUFFER_KV = ("e_k", "e_v")  # written in place by the rank loop, never gathered into a block's state
 
 
 def _group_tokens(slot: jax.Array, V: int, n_groups: int):
@@ -773,34 +798,41 @@ def _merge_tokens_impl(store: VoxelStore, slot, k, v, score, lam, weighting: Mer
     def store_as(name, x, like):  # the loop's state -> the store field's dtype
         return encode_kv(x, value_dtype, like.dtype) if name in _FLOAT_FIELDS else x.astype(like.dtype)
 
-    def per_stream(x):  # [R, S, G|E] bool -> [B] int32
-        return jnp.sum(x.reshape(B, -1), axis=1, dtype=jnp.int32)
+    def per_stream(x):  # [S, R, G|E] bool -> [B] int32
+        return jnp.sum(x.reshape(x.shape[0], B, -1), axis=(0, 2), dtype=jnp.int32)
 
     def run_block(fields, n_g, n_e, start, count, slot_b):
         """Gathers the groups' state once, runs the rank loop on it, scatters it back once."""
-        row = row_base + jnp.minimum(slot_b, V - 1)  # [R, S]; unused groups read slot V-1, unchanged
-        state = {name: load(name, x[row]) for name, x in fields.items()}  # each [R, S, G|E, (D)]
+        # [S, R] layout: position s of every row side by side. Rows share most evicted tokens (one voxel per
+        # token for all layers and heads), and the heads of a cache slot are adjacent in memory, so the rank
+        # loop's token gathers hit few pages.
+        start, count, slot_b = start.T, count.T, slot_b.T
+        row = row_base.T + jnp.minimum(slot_b, V - 1)  # [S, R]; unused groups read slot V-1, unchanged
+        state = {name: load(name, x[row]) for name, x in fields.items() if name not in _BUFFER_KV}
         n_g = n_g - per_stream(state["g_valid"])
         n_e = n_e - per_stream(state["e_valid"])
         e_valid = state.pop("e_valid")
-        state.update(g_nrm=_norm(state["g_k"]), e_nrm=_norm(state["e_k"]),
-                     e_len=jnp.sum(e_valid, axis=-1, dtype=jnp.int32))  # the buffer is a prefix
+        state.update(g_nrm=_norm(state["g_k"]), e_len=jnp.sum(e_valid, axis=-1, dtype=jnp.int32))  # a prefix
 
         def body(carry):
-            r, st = carry
-            active = r < count  # [R, S]
-            tok = tok_base + jnp.minimum(start + r, N - 1)  # [R, S] flat sorted positions
-            src = (order if rows is None else order_rows)[tok]  # [R, S] flat token rows
+            r, st, e_kv = carry
+            active = r < count  # [S, R]
+            tok = tok_base.T + jnp.minimum(start + r, N - 1)  # [S, R] flat sorted positions
+            src = (order if rows is None else order_rows)[tok]  # [S, R] flat token rows
             km = kf[src].astype(jnp.float32)
-            return r + 1, _merge_step(st, km, vf[src].astype(jnp.float32), _norm(km), s32[tok], active, lam,
-                                      weighting)
+            st, e_kv = _merge_step(st, e_kv, row, km, vf[src].astype(jnp.float32), _norm(km), s32[tok], active,
+                                   lam, weighting, value_dtype)
+            return r + 1, st, e_kv
 
         max_count = jnp.max(count)
-        _, state = jax.lax.while_loop(lambda c: c[0] < max_count, body, (jnp.zeros((), jnp.int32), state))
+        e_kv = (fields["e_k"], fields["e_v"])
+        _, state, e_kv = jax.lax.while_loop(lambda c: c[0] < max_count, body,
+                                            (jnp.zeros((), jnp.int32), state, e_kv))
+        fields = dict(fields, e_k=e_kv[0], e_v=e_kv[1])
         state["e_valid"] = jax.lax.broadcasted_iota(jnp.int32, e_valid.shape, 2) < state["e_len"][..., None]
-        state = {name: state[name] for name in _MERGE_FIELDS}
         dst = jnp.where(count > 0, row, R * V)  # unused groups are dropped
-        fields = {name: x.at[dst].set(store_as(name, state[name], x), mode="drop") for name, x in fields.items()}
+        fields = {name: x if name in _BUFFER_KV else x.at[dst].set(store_as(name, state[name], x), mode="drop")
+                  for name, x in fields.items()}
         return fields, n_g + per_stream(state["g_valid"]), n_e + per_stream(state["e_valid"])
 
     # Groups are sorted by size (largest first) and a block's trip count is its first group's size, so with
@@ -872,22 +904,26 @@ def merge_tokens(
       lam: similarity threshold (traced: changing it does not recompile).
       weighting: MergeWeighting.
       group_block: static; the largest block of voxel groups processed together (bounds the
-        working set to about B*L*H*group_block*(G+E)*D*2 float32; the result does not depend on it).
+        working set to about B*L*H*group_block*G*D*2 float32; the result does not depend on it).
 
     Implementation: the batch is folded into the row axis (R = B*L*H rows). Tokens are sorted by
     (slot, index) per row and grouped by voxel; groups are ordered by size (largest first) and cut
     into blocks of sizes 1, 3, 12, 48, ... up to `group_block`, then equal blocks. For each block
-    the groups' state is gathered ONCE, a `lax.while_loop` over the within-voxel rank r (trip
-    count = the block's largest group) processes the r-th token of every group of the block on
-    that small gathered block, and the state is scattered back ONCE (distinct voxels, so no
-    write conflicts). The sum over blocks of size x trip count is at most about 5x the number of
+    the groups' state is gathered ONCE (laid out [S, R], so that the rows' tokens at one position,
+    mostly the same cache slot in every layer and head, are read side by side), a `lax.while_loop`
+    over the within-voxel rank r (trip count = the block's largest group) processes the r-th token
+    of every group of the block on that small gathered block, and the state is scattered back ONCE
+    (distinct voxels, so no write conflicts). The buffer's keys and values are the exception: they
+    are never gathered; the loop writes an appended token into the store in place and the
+    aggregation reads the buffer from there. The sum over blocks of size x trip count is at most about 5x the number of
     tokens merged, so one voxel receiving every token costs about what spreading them does.
     The loop body (`_merge_step`) does per group what the step needs, not what the group holds: each
     step reads its tokens' rows straight from k / v (through the sort order; no sorted copy), its key
-    norm once, carries the entries' norms, reads all G keys only for the cosines, gathers the chosen
-    representative and scatters ONE D-row (the merged representative or the appended buffer entry);
-    the aggregation / re-merge / insertion (D-wide over E and G) runs only for the groups whose buffer
-    fills on that step, listed and processed in passes of 1/8 of the block (as many as needed).
+    norm once, carries the representatives' norms, reads all G keys only for the cosines, gathers the
+    chosen representative and scatters ONE D-row (the merged representative or the appended buffer
+    entry); the aggregation / re-merge / insertion (D-wide over E and G, its weighted sums as batched
+    matrix products) runs only for the groups whose buffer fills on that step, listed and processed in
+    passes of 1/8 of the block (as many as needed).
     The processing order is the one above
     (unchanged), so the result is Algorithm 1's, equal to the sequential reference.
     Not donated: jit the caller with the store donated.
