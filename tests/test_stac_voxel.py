@@ -453,6 +453,28 @@ def test_one_voxel_and_spread_tokens_match_reference_with_many_tokens():
         assert_matches(store, ref)
 
 
+
+@pytest.mark.parametrize("major_max", [7, 2**30])  # one packed int32 key / the two-key sort (would overflow)
+def test_sort_pairs_orders_by_major_then_minor(major_max):
+    rng = np.random.default_rng(3)
+    R, M = 4, 40
+    major = rng.integers(0, 8, size=(R, M)).astype(np.int32)  # many ties, broken by minor
+    major[1, 5] = major_max
+    minor = np.stack([rng.permutation(M) for _ in range(R)]).astype(np.int32)
+    got_major, got_minor = vx._sort_pairs(jnp.asarray(major), major_max, jnp.asarray(minor), M)
+    order = np.lexsort((minor, major), axis=-1)
+    np.testing.assert_array_equal(got_major, np.take_along_axis(major, order, axis=1))
+    np.testing.assert_array_equal(got_minor, np.take_along_axis(minor, order, axis=1))
+
+
+def test_group_tokens_lists_groups_largest_first_then_by_slot():
+    slot = np.array([[3, 1, 3, -1, 5, 1, 3, 9, 5, 0]], np.int32)  # 9 >= V = 8: ignored like -1
+    s_idx, g_start, g_count, g_slot = vx._group_tokens(jnp.asarray(slot), 8, 5)
+    np.testing.assert_array_equal(s_idx[0, :8], [9, 1, 5, 0, 2, 6, 4, 8])  # by (slot, index)
+    np.testing.assert_array_equal(g_slot, [[3, 1, 5, 0, 8]])  # sizes 3, 2, 2, 1; ties by slot; 8 = unused
+    np.testing.assert_array_equal(g_count, [[3, 2, 2, 1, 0]])
+    np.testing.assert_array_equal(g_start, [[3, 1, 6, 0, 0]])
+
 def test_merge_token_rows_equals_merge_tokens_of_the_gathered_rows():
     """Tokens read from a table by row (the STAC update reads evicted tokens straight from the KV cache) merge
     exactly as the same tokens passed as arrays; bad shapes are refused."""

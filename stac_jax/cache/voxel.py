@@ -744,7 +744,7 @@ def _group_tokens(slot: jax.Array, V: int, n_groups: int):
     R, N = slot.shape
     key = jnp.where((slot >= 0) & (slot < V), slot, V).astype(jnp.int32)
     iota = jnp.broadcast_to(jnp.arange(N, dtype=jnp.int32), (R, N))
-    s_slot, s_idx = jax.lax.sort((key, iota), dimension=1, num_keys=2)  # [R, N]
+    s_slot, s_idx = _sort_pairs(key, V, iota, N)  # [R, N] by (slot, index)
     in_voxel = s_slot < V
     prev = jnp.concatenate([jnp.full((R, 1), -1, jnp.int32), s_slot[:, :-1]], axis=1)
     is_start = in_voxel & (s_slot != prev)
@@ -754,8 +754,21 @@ def _group_tokens(slot: jax.Array, V: int, n_groups: int):
     g_start = jnp.zeros((R, n_groups), jnp.int32).at[ri, start_dst].set(iota, mode="drop")
     g_slot = jnp.full((R, n_groups), V, jnp.int32).at[ri, start_dst].set(s_slot, mode="drop")
     g_count = jnp.zeros((R, n_groups), jnp.int32).at[ri, jnp.where(in_voxel, gid, n_groups)].add(1, mode="drop")
-    neg_count, g_start, g_slot = jax.lax.sort((-g_count, g_start, g_slot), dimension=1, num_keys=1)
-    return s_idx, g_start, -neg_count, g_slot
+    # largest first; equal counts in group order (i.e. by slot)
+    gi = jnp.broadcast_to(jnp.arange(n_groups, dtype=jnp.int32), (R, n_groups))
+    missing, order = _sort_pairs(N - g_count, N, gi, n_groups)
+    g_start, g_slot = (jnp.take_along_axis(x, order, axis=1) for x in (g_start, g_slot))
+    return s_idx, g_start, N - missing, g_slot
+
+
+def _sort_pairs(major: jax.Array, major_max: int, minor: jax.Array, n_minor: int) -> tuple[jax.Array, jax.Array]:
+    """Sorts int32 [R, M] pairs along axis 1 by (major, minor); 0 <= major <= major_max and 0 <= minor < n_minor
+    (static bounds). When major_max * n_minor + n_minor fits in int32, as ONE packed key: XLA's CPU sort of one
+    int32 operand is ~6x faster than of two operands with two keys (bench/RESULTS.md, session 7)."""
+    if (major_max + 1) * n_minor <= np.iinfo(np.int32).max:
+        packed = jax.lax.sort(major * n_minor + minor, dimension=1)
+        return packed // n_minor, packed % n_minor
+    return jax.lax.sort((major, minor), dimension=1, num_keys=2)
 
 
 def _geometric_blocks(n_groups: int, cap: int) -> list[tuple[int, int]]:
@@ -907,8 +920,8 @@ def merge_tokens(
         working set to about B*L*H*group_block*G*D*2 float32; the result does not depend on it).
 
     Implementation: the batch is folded into the row axis (R = B*L*H rows). Tokens are sorted by
-    (slot, index) per row and grouped by voxel; groups are ordered by size (largest first) and cut
-    into blocks of sizes 1, 3, 12, 48, ... up to `group_block`, then equal blocks. For each block
+    (slot, index) per row (one packed int32 key where it fits, `_sort_pairs`) and grouped by voxel;
+    groups are ordered by size (largest first; ties by slot) and cut into blocks of sizes 1, 3, 12, 48, ... up to `group_block`, then equal blocks. For each block
     the groups' state is gathered ONCE (laid out [S, R], so that the rows' tokens at one position,
     mostly the same cache slot in every layer and head, are read side by side), a `lax.while_loop`
     over the within-voxel rank r (trip count = the block's largest group) processes the r-th token
