@@ -453,7 +453,6 @@ def test_one_voxel_and_spread_tokens_match_reference_with_many_tokens():
         assert_matches(store, ref)
 
 
-
 @pytest.mark.parametrize("major_max", [7, 2**30])  # one packed int32 key / the two-key sort (would overflow)
 def test_sort_pairs_orders_by_major_then_minor(major_max):
     rng = np.random.default_rng(3)
@@ -474,6 +473,7 @@ def test_group_tokens_lists_groups_largest_first_then_by_slot():
     np.testing.assert_array_equal(g_slot, [[3, 1, 5, 0, 8]])  # sizes 3, 2, 2, 1; ties by slot; 8 = unused
     np.testing.assert_array_equal(g_count, [[3, 2, 2, 1, 0]])
     np.testing.assert_array_equal(g_start, [[3, 1, 6, 0, 0]])
+
 
 def test_merge_token_rows_equals_merge_tokens_of_the_gathered_rows():
     """Tokens read from a table by row (the STAC update reads evicted tokens straight from the KV cache) merge

@@ -921,15 +921,16 @@ def merge_tokens(
 
     Implementation: the batch is folded into the row axis (R = B*L*H rows). Tokens are sorted by
     (slot, index) per row (one packed int32 key where it fits, `_sort_pairs`) and grouped by voxel;
-    groups are ordered by size (largest first; ties by slot) and cut into blocks of sizes 1, 3, 12, 48, ... up to `group_block`, then equal blocks. For each block
-    the groups' state is gathered ONCE (laid out [S, R], so that the rows' tokens at one position,
-    mostly the same cache slot in every layer and head, are read side by side), a `lax.while_loop`
-    over the within-voxel rank r (trip count = the block's largest group) processes the r-th token
-    of every group of the block on that small gathered block, and the state is scattered back ONCE
-    (distinct voxels, so no write conflicts). The buffer's keys and values are the exception: they
-    are never gathered; the loop writes an appended token into the store in place and the
-    aggregation reads the buffer from there. The sum over blocks of size x trip count is at most about 5x the number of
-    tokens merged, so one voxel receiving every token costs about what spreading them does.
+    groups are ordered by size (largest first; ties by slot) and cut into blocks of sizes 1, 3, 12,
+    48, ... up to `group_block`, then equal blocks. For each block the groups' state is gathered ONCE
+    (laid out [S, R], so that the rows' tokens at one position, mostly the same cache slot in every
+    layer and head, are read side by side), a `lax.while_loop` over the within-voxel rank r (trip
+    count = the block's largest group) processes the r-th token of every group of the block on that
+    small gathered block, and the state is scattered back ONCE (distinct voxels, so no write
+    conflicts). The buffer's keys and values are the exception: they are never gathered; the loop
+    writes an appended token into the store in place and the aggregation reads the buffer from there.
+    The sum over blocks of size x trip count is at most about 5x the number of tokens merged, so one
+    voxel receiving every token costs about what spreading them does.
     The loop body (`_merge_step`) does per group what the step needs, not what the group holds: each
     step reads its tokens' rows straight from k / v (through the sort order; no sorted copy), its key
     norm once, carries the representatives' norms, reads all G keys only for the cosines, gathers the
