@@ -25,7 +25,7 @@ import stac_jax
 from stac_jax.attention import AttentionImpl
 from stac_jax.eval.synthetic.training import Split
 from stac_jax.model.vggt import CausalVGGT
-from stac_jax.train.data import Batch, DataConfig, make_batch
+from stac_jax.train.data import Batch, DataConfig, make_batch, to_device
 from stac_jax.train.forward import causal_forward
 from stac_jax.train.losses import LossConfig, total_loss
 
@@ -77,7 +77,7 @@ def main():
         print(json.dumps({k: (np.round(v, 3).tolist() if isinstance(v, list) else round(v, 3))
                           for k, v in res["per_frame"][-1].items()}), flush=True)
     # gradient norm of each loss term w.r.t. the camera head and the aggregator
-    b = Batch(*(jnp.asarray(x) for x in make_batch(data, 0, Split.HELD_OUT)))
+    b = to_device(make_batch(data, 0, Split.HELD_OUT))
     cfg = LossConfig()
 
     def term(params, name):

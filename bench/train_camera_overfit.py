@@ -17,7 +17,7 @@ import time
 import jax.numpy as jnp
 import numpy as np
 
-from stac_jax.train.data import Batch, DataConfig, make_batch
+from stac_jax.train.data import Batch, DataConfig, make_batch, to_device
 from stac_jax.train.loop import TrainConfig, fresh_state, train_step_for
 from stac_jax.train.losses import LossConfig
 from stac_jax.train.optim import OptimConfig
@@ -50,7 +50,7 @@ def main():
                       optim=OptimConfig(lr=args.lr, warmup_steps=20))
     _, step = train_step_for(cfg)
     params, opt = fresh_state(cfg)
-    batches = [Batch(*(jnp.asarray(x) for x in make_batch(data, i))) for i in range(args.sequences)]
+    batches = [to_device(make_batch(data, i)) for i in range(args.sequences)]
     base = const_baseline(np.stack([np.asarray(b.pose_enc[0]) for b in batches]))
     print("constant baseline on these sequences", base, flush=True)
     hist, t0 = [], time.perf_counter()

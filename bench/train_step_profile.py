@@ -28,7 +28,7 @@ from stac_jax.model.aggregator import Aggregator, GlobalContext
 from stac_jax.model.camera_head import CameraHead
 from stac_jax.model.dpt_head import DPTHead
 from stac_jax.model.vggt import CausalVGGT
-from stac_jax.train.data import Batch, DataConfig, make_batch
+from stac_jax.train.data import Batch, DataConfig, make_batch, to_device
 from stac_jax.train.forward import _empty_contexts, causal_forward
 from stac_jax.train.loop import init_params
 from stac_jax.train.losses import LossConfig, camera_loss, regression_loss, total_loss
@@ -47,7 +47,7 @@ def main():
     args = ap.parse_args()
     cfg = model_config(ModelSize(args.size), img_size=max(args.height, args.width))
     data = DataConfig(batch=1, frames=args.frames, height=args.height, width=args.width)
-    b = Batch(*(jnp.asarray(x) for x in make_batch(data, 0)))
+    b = to_device(make_batch(data, 0))
     params = init_params(cfg, 0)
     model = CausalVGGT(cfg, attention=AttentionImpl.XLA_DENSE)
     lcfg = LossConfig()

@@ -2,6 +2,7 @@
 
     PYTHONPATH=. python bench/train_step_time.py --sizes tiny small base --frames 8 --height 112 --width 112
     PYTHONPATH=. python bench/train_step_time.py --sizes small --compare scan masked --steps 4
+    PYTHONPATH=. python bench/train_step_time.py --sizes small --shapes 8:0 16:4 24:6 --steps 5
 
 Prints and saves bench/out/train_step_time.json: per size the parameter count, compile time, the median of
 `--steps` timed steps (after one warm-up step), and the synthetic generator's frames/s at the same frame size.
@@ -10,6 +11,9 @@ Prints and saves bench/out/train_step_time.json: per size the parameter count, c
 every variant is compiled first, then step i of every variant runs before step i + 1 of any (interleaved), on
 the same batches from the same initial state, so a machine shared with other work distorts them alike. Each
 step's wall time and this process's CPU time (all threads, `time.process_time`) are recorded.
+
+`--shapes S:K ...` times sequences of S frames whose depth/point heads are trained on K of them (0: all;
+`--head-frames` of the trainer), one shape after another, for the first of `--sizes`.
 """
 from __future__ import annotations
 
@@ -24,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from stac_jax.eval.synthetic.training import make_sequence
-from stac_jax.train.data import Batch, DataConfig, make_batch
+from stac_jax.train.data import Batch, DataConfig, make_batch, to_device
 from stac_jax.train.loop import TrainConfig, fresh_state, train_step_for
 from stac_jax.train.optim import OptimConfig
 from stac_jax.train.sizes import ModelSize
@@ -34,7 +38,7 @@ def time_size(size: ModelSize, data: DataConfig, steps: int, chunk: int, remat: 
     cfg = TrainConfig(size=size, data=data, optim=OptimConfig(warmup_steps=0), steps=1000, chunk=chunk, remat=remat)
     _, step = train_step_for(cfg)
     params, state = fresh_state(cfg)
-    batches = [Batch(*(jnp.asarray(x) for x in make_batch(data, i))) for i in range(steps + 1)]
+    batches = [to_device(make_batch(data, i)) for i in range(steps + 1)]
     t0 = time.perf_counter()
     compiled = step.lower(params, state, batches[0]).compile()
     compile_s = time.perf_counter() - t0
@@ -52,7 +56,7 @@ def time_size(size: ModelSize, data: DataConfig, steps: int, chunk: int, remat: 
 def compare(size: ModelSize, data: DataConfig, steps: int, chunk: int, methods: list[str]) -> dict:
     cfgs = {m: TrainConfig(size=size, data=data, optim=OptimConfig(warmup_steps=0), steps=1000, chunk=chunk,
                            forward=m) for m in methods}
-    batches = [Batch(*(jnp.asarray(x) for x in make_batch(data, i))) for i in range(steps + 1)]
+    batches = [to_device(make_batch(data, i)) for i in range(steps + 1)]
     state, compiled, rows = {}, {}, {}
     for m, cfg in cfgs.items():
         _, step = train_step_for(cfg)
@@ -87,8 +91,27 @@ def main():
     ap.add_argument("--remat", action="store_true")
     ap.add_argument("--compare", nargs="+", default=None, metavar="METHOD",
                     help="time these forward methods interleaved (e.g. scan masked) instead of the size survey")
+    ap.add_argument("--shapes", nargs="+", default=None, metavar="S:K",
+                    help="time S-frame sequences with the heads on K frames (0: all), for the first size")
     ap.add_argument("--out", default="bench/out/train_step_time.json")
     args = ap.parse_args()
+    if args.shapes:
+        rows = []
+        for shape in args.shapes:
+            frames, heads = (int(x) for x in shape.split(":"))
+            data = DataConfig(batch=args.batch, frames=frames, height=args.height, width=args.width,
+                              head_frames=heads)
+            row = {"frames": frames, "head_frames": heads,
+                   **time_size(ModelSize(args.sizes[0]), data, args.steps, args.chunk, args.remat)}
+            print(json.dumps({k: v for k, v in row.items() if k not in ("step_s", "losses")}), flush=True)
+            rows.append(row)
+        result = {"machine": f"{platform.machine()} {os.cpu_count()} cores", "jax": jax.__version__,
+                  "shapes": rows}
+        os.makedirs(os.path.dirname(args.out), exist_ok=True)
+        with open(args.out, "w") as f:
+            json.dump(result, f, indent=1)
+        print(f"wrote {args.out}")
+        return
     data = DataConfig(batch=args.batch, frames=args.frames, height=args.height, width=args.width)
     t = time.perf_counter()
     n = 4

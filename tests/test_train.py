@@ -6,6 +6,7 @@ training forward and one streaming step.
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 
@@ -20,8 +21,8 @@ from stac_jax.eval.synthetic.training import Split
 from stac_jax.model.camera_head import activate_pose
 from stac_jax.model.vggt import CausalVGGT
 from stac_jax.train import losses
-from stac_jax.train.cli import main as cli_main
-from stac_jax.train.data import Batch, DataConfig, make_batch
+from stac_jax.train.cli import build_parser, config_from_args, main as cli_main
+from stac_jax.train.data import Batch, DataConfig, make_batch, to_device
 from stac_jax.train.forward import causal_forward
 from stac_jax.attention import AttentionImpl
 from stac_jax.train.loop import TrainConfig, export_latest, fresh_state, init_params, train, train_step_for
@@ -203,7 +204,7 @@ def test_exact_zero_residual_has_a_finite_gradient():
 def test_train_step_lowers_loss_on_fixed_batch():
     _, step = train_step_for(CFG)
     params, state = fresh_state(CFG)
-    batch = Batch(*(jnp.asarray(x) for x in make_batch(CFG.data, 0)))
+    batch = to_device(make_batch(CFG.data, 0))
     first = None
     for _ in range(4):
         params, state, metrics = step(params, state, batch)
@@ -223,12 +224,12 @@ def test_non_finite_gradient_skips_the_update():
     _, step = train_step_for(CFG)
     params, state = fresh_state(CFG)
     before = [np.asarray(x) for x in jax.tree.leaves((params, state))]
-    params, state, metrics = step(params, state, Batch(*(jnp.asarray(x) for x in _nan_depth_batch(0))))
+    params, state, metrics = step(params, state, to_device(_nan_depth_batch(0)))
     assert float(metrics["skipped"]) == 1.0 and not np.isfinite(float(metrics["grad_norm"]))
     after = [np.asarray(x) for x in jax.tree.leaves((params, state))]
     for x, y in zip(before, after):
         np.testing.assert_array_equal(x, y)  # params and optimiser state untouched
-    params, state, metrics = step(params, state, Batch(*(jnp.asarray(x) for x in make_batch(CFG.data, 0))))
+    params, state, metrics = step(params, state, to_device(make_batch(CFG.data, 0)))
     assert float(metrics["skipped"]) == 0.0 and np.isfinite(float(metrics["max_conf"]))
     assert any(not np.array_equal(x, np.asarray(y)) for x, y in zip(before, jax.tree.leaves(params)))
     assert step._cache_size() == 1
@@ -314,3 +315,55 @@ def test_init_from_starts_at_the_checkpoints_params_and_refuses_another_model(tm
                                                                          "width": 42})})
     with pytest.raises(ValueError, match="differs"):
         fresh_state(other)
+
+
+def test_command_line_loss_weights_reach_the_config(tmp_path, capsys):
+    base = ["--out", str(tmp_path / "run"), "--steps", "3"]
+    assert config_from_args(build_parser().parse_args(base)).loss == losses.LossConfig()
+    cfg = config_from_args(build_parser().parse_args(base + ["--camera-weight", "0.25", "--focal-weight", "0.1"]))
+    assert (cfg.loss.camera_weight, cfg.loss.focal_weight) == (0.25, 0.1)
+    assert dataclasses.replace(cfg.loss, camera_weight=5.0, focal_weight=0.5) == losses.LossConfig()
+    assert cli_main(base + ["--camera-weight", "-1"]) == 2
+    assert "camera_weight must be a finite number >= 0" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()  # a refused configuration writes nothing
+
+
+
+def test_heads_on_a_subset_of_frames_equal_the_full_forward_there():
+    data = DataConfig(batch=1, frames=4, height=H, width=W, head_frames=2)
+    picks = [make_batch(data, step).head_frames for step in range(6)]
+    for idx in picks:
+        assert idx.dtype == np.int32 and idx.shape == (2,) and np.all(np.diff(idx) > 0) and idx.max() < 4
+    assert np.array_equal(picks[3], make_batch(data, 3).head_frames)  # a pure function of the step (resumes)
+    assert len({tuple(i) for i in picks}) > 1  # new frames at other steps
+    assert make_batch(dataclasses.replace(data, head_frames=0), 0).head_frames is None
+    assert make_batch(dataclasses.replace(data, head_frames=4), 0).head_frames is None
+    with pytest.raises(ValueError, match="head_frames"):
+        DataConfig(frames=4, head_frames=5)
+    step = next(i for i, idx in enumerate(picks) if not np.array_equal(idx, [0, 1]))  # not the first K frames
+    batch = make_batch(data, step)
+    idx = batch.head_frames
+    params = _sensitive_params()
+    model = CausalVGGT(MICRO, attention=AttentionImpl.XLA_DENSE)
+    full = causal_forward(model, params, jnp.asarray(batch.images), 1)
+    part = causal_forward(model, params, jnp.asarray(batch.images), 1, head_frames=jnp.asarray(idx))
+    assert part.depth.shape == (1, 2, H, W) and part.world_points.shape == (1, 2, H, W, 3)
+    for name in ("depth", "depth_conf", "world_points", "world_points_conf"):
+        np.testing.assert_allclose(np.asarray(getattr(part, name)), np.asarray(getattr(full, name))[:, idx],
+                                   rtol=1e-6, atol=1e-6, err_msg=name)
+    np.testing.assert_array_equal(np.asarray(part.pose_iters), np.asarray(full.pose_iters))
+    # the loss of the subset equals the full loss of a batch holding only those frames' maps (camera: all frames)
+    _, got = losses.total_loss(part, to_device(batch), losses.LossConfig())
+    only = batch._replace(depth=batch.depth[:, idx], world_points=batch.world_points[:, idx],
+                          valid=batch.valid[:, idx], head_frames=None)
+    ref_out = full._replace(depth=full.depth[:, idx], depth_conf=full.depth_conf[:, idx],
+                            world_points=full.world_points[:, idx], world_points_conf=full.world_points_conf[:, idx])
+    _, want = losses.total_loss(ref_out, to_device(only), losses.LossConfig())
+    for key in want:
+        np.testing.assert_allclose(float(got[key]), float(want[key]), rtol=1e-5, err_msg=key)
+    _, every = losses.total_loss(full, to_device(batch._replace(head_frames=None)), losses.LossConfig())
+    assert float(every["depth_reg"]) != float(got["depth_reg"])  # the subset is not the whole sequence
+    with pytest.raises(ValueError, match="masked forward only"):
+        causal_forward(model, params, jnp.asarray(batch.images), 1, method="scan", head_frames=jnp.asarray(idx))
+    cfg = config_from_args(build_parser().parse_args(["--out", "x", "--steps", "1", "--head-frames", "3"]))
+    assert cfg.data.head_frames == 3

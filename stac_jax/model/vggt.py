@@ -54,14 +54,16 @@ class CausalVGGT(nn.Module):
 
     def __call__(self, images, is_first, agg_ctx: GlobalContext, cam_ctx: CameraContext,
                  need_colsum: bool = False, return_layers: bool = False, frame_valid=None,
-                 causal_block: int | None = None) -> ModelOut:
+                 causal_block: int | None = None, head_frames=None) -> ModelOut:
         """images [B, S, H, W, 3] in [0, 1]; is_first [B, S] bool (first frame of the stream);
         frame_valid [B, S] bool or None (all valid): invalid frames (padding of a partial chunk, a finished
         stream) are masked out as keys of every global and camera-trunk attention and their queries add nothing
         to the column sums, so valid frames' outputs equal those of a chunk without them; their own outputs are
         don't-care (finite). causal_block None or T (needs AttentionImpl.XLA_DENSE): the chunk is run as S/T
         blocks of T frames, each attending to the context, itself and the earlier blocks only, which equals
-        streaming the blocks one after another (the whole-sequence training forward, train/forward.py)."""
+        streaming the blocks one after another (the whole-sequence training forward, train/forward.py).
+        head_frames [K] int or None (all S): the depth and point heads run on these frames only (training), so
+        depth/points and their confidences are [B, K, ...]; the camera head and the caches cover every frame."""
         b, s, hh, ww, _ = images.shape
         if frame_valid is not None and tuple(frame_valid.shape) != (b, s):
             raise ValueError(f"frame_valid must have shape [B, S] = {(b, s)}, got {tuple(frame_valid.shape)}")
@@ -69,9 +71,11 @@ class CausalVGGT(nn.Module):
         agg = self.aggregator(images, is_first, agg_ctx, need_colsum, frame_valid, keep, causal_block)
         layers = [None if x is None else x.astype(F32) for x in agg.layers]  # heads run in float32, as upstream
         cam = self.camera_head(layers[-1][:, :, 0], cam_ctx, frame_valid, causal_block)
-        pts, pts_conf = self.point_head(layers, hh, ww)
-        dep, dep_conf = self.depth_head(layers, hh, ww)
-        shp = (b, s, hh, ww)
+        head_layers = layers if head_frames is None else [
+            None if x is None else jnp.take(x, head_frames, axis=1) for x in layers]  # [B, K, T, C] each
+        pts, pts_conf = self.point_head(head_layers, hh, ww)
+        dep, dep_conf = self.depth_head(head_layers, hh, ww)
+        shp = (b, s if head_frames is None else head_frames.shape[0], hh, ww)
         return ModelOut(dep.reshape(shp), dep_conf.reshape(shp), pts.reshape(shp + (3,)), pts_conf.reshape(shp),
                         cam.pose_enc, agg.k, agg.v, agg.colsum, cam.k, cam.v, layers if return_layers else None,
                         cam.pose_iters)

@@ -14,6 +14,7 @@ import sys
 from stac_jax.train.data import SCALE_FROM, DataConfig
 from stac_jax.train.forward import METHODS
 from stac_jax.train.loop import DTYPES, TrainConfig, train
+from stac_jax.train.losses import LossConfig
 from stac_jax.train.optim import OptimConfig
 from stac_jax.train.sizes import ModelSize
 
@@ -34,6 +35,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--remat", action="store_true", help="recompute activations in the backward pass (scan only)")
     p.add_argument("--forward", default="masked", choices=list(METHODS),
                    help="causal forward: one block-causally masked pass over the sequence, or a scan of chunks")
+    p.add_argument("--head-frames", type=int, default=0, metavar="K",
+                   help="train the depth and point heads on K random frames of each sequence (new ones each step; "
+                        "the trunk and camera head still see every frame); 0: all frames")
+    p.add_argument("--camera-weight", type=float, default=LossConfig.camera_weight,
+                   help="weight of the camera (pose encoding) loss against depth and points (1 each)")
+    p.add_argument("--focal-weight", type=float, default=LossConfig.focal_weight,
+                   help="weight of the FoV term inside the camera loss (translation and rotation: 1)")
     p.add_argument("--data-seed", type=int, default=0)
     p.add_argument("--max-step-deg", type=float, default=60.0,
                    help="largest camera step per frame of the synthetic paths (3-60 degrees, log-uniform from 3)")
@@ -49,17 +57,22 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def config_from_args(args: argparse.Namespace) -> TrainConfig:
+    """The run's TrainConfig from the parsed command line (ValueError on an invalid combination)."""
+    return TrainConfig(size=ModelSize(args.model_size),
+                       data=DataConfig(batch=args.batch, frames=args.frames, height=args.height, width=args.width,
+                                       seed=args.data_seed, scale_from=args.scale_from,
+                                       max_step_deg=args.max_step_deg, head_frames=args.head_frames),
+                       optim=OptimConfig(lr=args.lr, warmup_steps=args.warmup),
+                       loss=LossConfig(camera_weight=args.camera_weight, focal_weight=args.focal_weight),
+                       steps=args.steps, chunk=args.chunk, dtype=args.dtype, remat=args.remat, forward=args.forward,
+                       init_seed=args.init_seed, init_from=args.init_from, checkpoint_every=args.checkpoint_every)
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        cfg = TrainConfig(size=ModelSize(args.model_size),
-                          data=DataConfig(batch=args.batch, frames=args.frames, height=args.height, width=args.width,
-                                          seed=args.data_seed, scale_from=args.scale_from,
-                                          max_step_deg=args.max_step_deg),
-                          optim=OptimConfig(lr=args.lr, warmup_steps=args.warmup), steps=args.steps,
-                          chunk=args.chunk, dtype=args.dtype, remat=args.remat, forward=args.forward,
-                          init_seed=args.init_seed, init_from=args.init_from,
-                          checkpoint_every=args.checkpoint_every)
+        cfg = config_from_args(args)
         result = train(cfg, args.out, resume=args.resume, time_limit_s=args.time_limit)
     except (ValueError, FileExistsError, FloatingPointError) as e:
         print(f"stac-jax train: error: {e}", file=sys.stderr)

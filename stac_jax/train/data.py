@@ -32,6 +32,8 @@ class Batch(NamedTuple):
     valid: np.ndarray  # [B, S, H, W] bool
     pose_enc: np.ndarray  # [B, S, 9] absT_quaR_FoV of the normalised cameras
     scale: np.ndarray  # [B] metres per normalised unit
+    head_frames: np.ndarray | None = None  # [K] int32, sorted: the frames the depth/point heads are trained on
+    # (None: all S). The trunk and the camera head always see and are trained on every frame.
 
 
 SCALE_FROM = ("first", "all")
@@ -46,6 +48,7 @@ class DataConfig:
     seed: int = 0  # base of the deterministic sequence order
     scale_from: str = "first"  # normalisation unit: mean point distance of the "first" frame or of "all" frames
     max_step_deg: float = 60.0  # camera steps per frame are 3–max degrees (synthetic.training.random_loop)
+    head_frames: int = 0  # K > 0: supervise the DPT heads on K of the S frames (new ones each step); 0: all
 
     def __post_init__(self):
         if self.scale_from not in SCALE_FROM:
@@ -53,6 +56,9 @@ class DataConfig:
         for name in ("batch", "frames", "height", "width"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not 0 <= self.head_frames <= self.frames:
+            raise ValueError(f"head_frames must be in [0, frames={self.frames}] (0: every frame), "
+                             f"got {self.head_frames}")
         if not 3.0 <= self.max_step_deg <= 60.0:
             raise ValueError(f"max_step_deg must be in [3, 60], got {self.max_step_deg}")
         if self.height % 14 or self.width % 14:
@@ -102,4 +108,20 @@ def make_batch(cfg: DataConfig, step: int, split: Split = Split.TRAIN) -> Batch:
         depth, pts, extr, scale = normalise(seq, cfg.scale_from)
         pose = extri_intri_to_pose_encoding(extr, seq.intrinsic, (cfg.height, cfg.width))
         parts.append((seq.images, depth, pts, seq.valid, pose, np.float32(scale)))
-    return Batch(*(np.stack(x) for x in zip(*parts)))
+    return Batch(*(np.stack(x) for x in zip(*parts)), head_frames=head_frames(cfg, step))
+
+
+def head_frames(cfg: DataConfig, step: int) -> np.ndarray | None:
+    """The K frames whose depth and point maps are supervised at `step` (sorted, distinct, a pure function of
+    (seed, step)), or None when every frame is (`cfg.head_frames` 0 or S)."""
+    if cfg.head_frames in (0, cfg.frames):
+        return None
+    rng = np.random.default_rng([cfg.seed, step, 0x4EAD])
+    return np.sort(rng.choice(cfg.frames, cfg.head_frames, replace=False)).astype(np.int32)
+
+
+def to_device(batch: Batch) -> Batch:
+    """The batch's arrays as jax arrays (None fields kept)."""
+    import jax.numpy as jnp
+
+    return Batch(*(None if x is None else jnp.asarray(x) for x in batch))

@@ -63,11 +63,12 @@ METHODS = ("masked", "scan")
 
 
 def causal_forward(model: CausalVGGT, params, images, chunk: int = 1, remat: bool = False,
-                   method: str = "masked") -> SequenceOut:
+                   method: str = "masked", head_frames=None) -> SequenceOut:
     """images [B, S, H, W, 3] in [0, 1], S a multiple of `chunk` -> predictions for every frame.
 
     Chunk i (frames [i·T, (i+1)·T)) attends to frames < i·T and to its own frames (module docstring).
     `remat` (scan only) recomputes each chunk's activations in the backward pass (less memory, ~1.3x the time).
+    `head_frames` (masked only) [K] int: the depth/point heads run on these frames only ([B, K, ...] outputs).
     """
     cfg = model.cfg
     b, s, hh, ww, _ = images.shape
@@ -76,12 +77,15 @@ def causal_forward(model: CausalVGGT, params, images, chunk: int = 1, remat: boo
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     p = cfg.tokens_per_frame(hh, ww)
+    if head_frames is not None and method != "masked":
+        raise ValueError("head_frames applies to the masked forward only")
     if method == "masked":
         if remat:
             raise ValueError("remat applies to the scan forward only")
         agg0, cam0 = _empty_contexts(cfg, b, 0, p, model.dtype)  # nothing before the sequence
         is_first = jnp.broadcast_to(jnp.arange(s) == 0, (b, s))
-        out = model.apply({"params": params}, images, is_first, agg0, cam0, causal_block=chunk)
+        out = model.apply({"params": params}, images, is_first, agg0, cam0, causal_block=chunk,
+                          head_frames=head_frames)
         return SequenceOut(out.depth, out.depth_conf, out.world_points, out.world_points_conf, out.pose_enc,
                            out.pose_iters)
     n = s // chunk

@@ -29,7 +29,7 @@ from stac_jax.attention import AttentionImpl
 from stac_jax.model.stacking import stack_layers
 from stac_jax.config import ModelConfig, ModelKind, as_enum
 from stac_jax.model.vggt import CausalVGGT
-from stac_jax.train.data import Batch, DataConfig, make_batch
+from stac_jax.train.data import Batch, DataConfig, make_batch, to_device
 from stac_jax.train.forward import METHODS, causal_forward
 from stac_jax.train.losses import LossConfig, total_loss
 from stac_jax.train.optim import OptimConfig, make_optimizer, schedule
@@ -150,7 +150,7 @@ def make_train_step(cfg: TrainConfig, optimizer):
     model = CausalVGGT(cfg.model, DTYPES[cfg.dtype], attention=AttentionImpl.XLA_DENSE)  # differentiable
 
     def loss_fn(params, batch: Batch):
-        out = causal_forward(model, params, batch.images, cfg.chunk, cfg.remat, cfg.forward)
+        out = causal_forward(model, params, batch.images, cfg.chunk, cfg.remat, cfg.forward, batch.head_frames)
         return total_loss(out, batch, cfg.loss)
 
     def step(params, opt_state, batch: Batch):
@@ -289,7 +289,7 @@ def train(cfg: TrainConfig, out, resume: bool = False, time_limit_s: float | Non
         t0 = time.perf_counter()
         step = start
         while step < cfg.steps:
-            batch = Batch(*(jnp.asarray(x) for x in make_batch(cfg.data, step)))
+            batch = to_device(make_batch(cfg.data, step))
             t_step = time.perf_counter()
             params, opt_state, metrics = step_fn(params, opt_state, batch)
             metrics = {k: float(v) for k, v in metrics.items()}  # blocks until the step is done

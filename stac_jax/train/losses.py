@@ -41,6 +41,12 @@ class LossConfig:
     iteration_decay: float = 0.6  # camera loss weight decay^(It-1-k) of iteration k (0: last iteration only)
     fov_on_raw: bool = True  # FoV loss on the pre-activation value (gradient below the ReLU's zero)
 
+    def __post_init__(self):
+        for name in ("camera_weight", "depth_weight", "point_weight", "focal_weight"):
+            value = getattr(self, name)
+            if not (value >= 0.0 and value < float("inf")):
+                raise ValueError(f"loss {name} must be a finite number >= 0, got {value}")
+
 
 def _masked_mean(x, mask):
     return jnp.sum(jnp.where(mask, x, 0.0)) / jnp.maximum(jnp.sum(mask), 1)
@@ -103,12 +109,15 @@ def camera_loss(pose_iters, gt_pose, cfg: LossConfig) -> dict:
 
 def total_loss(out, batch, cfg: LossConfig) -> tuple[jnp.ndarray, dict]:
     """out: SequenceOut; batch: Batch arrays (jnp). -> (objective, named scalars)."""
-    b, s, h, w = batch.depth.shape
-    n = b * s
-    mask = batch.valid.reshape(n, h, w)
-    dep = regression_loss(out.depth.reshape(n, h, w, 1), batch.depth.reshape(n, h, w, 1), mask,
+    depth, points, valid = batch.depth, batch.world_points, batch.valid
+    if batch.head_frames is not None:  # the heads ran on these K frames only
+        depth, points, valid = (jnp.take(x, batch.head_frames, axis=1) for x in (depth, points, valid))
+    b, k, h, w = depth.shape
+    n = b * k
+    mask = valid.reshape(n, h, w)
+    dep = regression_loss(out.depth.reshape(n, h, w, 1), depth.reshape(n, h, w, 1), mask,
                           out.depth_conf.reshape(n, h, w), cfg)
-    pts = regression_loss(out.world_points.reshape(n, h, w, 3), batch.world_points.reshape(n, h, w, 3), mask,
+    pts = regression_loss(out.world_points.reshape(n, h, w, 3), points.reshape(n, h, w, 3), mask,
                           out.world_points_conf.reshape(n, h, w), cfg)
     cam = camera_loss(out.pose_iters, batch.pose_enc, cfg)
     objective = (cfg.camera_weight * cam["camera"]
