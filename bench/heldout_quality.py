@@ -34,11 +34,7 @@ def evaluate(model, seeds, frames: int, size: int) -> list[dict]:
     rows = []
     for seed in seeds:
         seq = make_sequence(seed, frames, size, size)
-        session = stac_jax.Session(model, stac_jax.CacheConfig.full(frames), 1)
-        out = []
-        for frame in seq.images:
-            out += session.push(frame)
-        out += session.flush()
+        out = list(stac_jax.stream(list(seq.images), model, stac_jax.CacheConfig.full(frames), 1))
         pred = {f: np.stack([np.asarray(getattr(r, f)) for r in out]) for f in ("depth", "world_points", "extrinsic")}
         err = score(_truth(seq), pred["depth"], pred["world_points"], pred["extrinsic"])
         cam = err["camera"]

@@ -51,11 +51,7 @@ def diagnose(model, seeds, frames: int, size: int, constant: np.ndarray) -> dict
     by_frame_seq, by_frame_own, edge, flat, blind, fov = [], [], [0.0, 0], [0.0, 0], [], []
     for seed in seeds:
         seq = make_sequence(seed, frames, size, size)
-        session = stac_jax.Session(model, stac_jax.CacheConfig.full(frames), 1)
-        out = []
-        for frame in seq.images:
-            out += session.push(frame)
-        out += session.flush()
+        out = list(stac_jax.stream(list(seq.images), model, stac_jax.CacheConfig.full(frames), 1))
         pred = np.stack([np.asarray(r.depth) for r in out]).astype(np.float64).reshape(frames, size, size)
         focal = np.array([float(np.asarray(r.intrinsic)[0, 0]) for r in out])
         gt = seq.depth.astype(np.float64)
