@@ -367,3 +367,6 @@ def test_heads_on_a_subset_of_frames_equal_the_full_forward_there():
         causal_forward(model, params, jnp.asarray(batch.images), 1, method="scan", head_frames=jnp.asarray(idx))
     cfg = config_from_args(build_parser().parse_args(["--out", "x", "--steps", "1", "--head-frames", "3"]))
     assert cfg.data.head_frames == 3
+    with pytest.raises(ValueError, match="masked forward only"):  # refused when configured, not at the first step
+        config_from_args(build_parser().parse_args(["--out", "x", "--steps", "1", "--head-frames", "3",
+                                                    "--forward", "scan"]))

@@ -65,6 +65,8 @@ class TrainConfig:
             raise ValueError(f"forward must be one of {METHODS}, got {self.forward!r}")
         if self.remat and self.forward != "scan":
             raise ValueError("remat applies to the scan forward only (forward='scan')")
+        if self.data.head_frames not in (0, self.data.frames) and self.forward != "masked":
+            raise ValueError("head_frames applies to the masked forward only (forward='masked')")
         if self.chunk < 1 or self.data.frames % self.chunk:
             raise ValueError(f"frames ({self.data.frames}) must be a positive multiple of chunk ({self.chunk})")
 
