@@ -339,6 +339,21 @@ def summarise(runs: dict) -> dict:
     return out
 
 
+def bootstrap_ratio_interval(numer: list[float], denom: list[float], level: float = 0.90, draws: int = 10000,
+                             seed: int = 0) -> tuple[float, float]:
+    """Percentile interval of mean(numer) / mean(denom) when the scenes are resampled with replacement, paired
+    (scene k's two values stay together): how far the ratio of means could move with another draw of scenes."""
+    numer, denom = np.asarray(numer, np.float64), np.asarray(denom, np.float64)
+    if numer.shape != denom.shape or numer.ndim != 1 or numer.size == 0:
+        raise ValueError(f"paired per-scene values needed, got shapes {numer.shape} and {denom.shape}")
+    if not 0 < level < 1:
+        raise ValueError(f"level must be in (0, 1), got {level}")
+    pick = np.random.default_rng(seed).integers(0, numer.size, size=(draws, numer.size))
+    stat = numer[pick].mean(axis=1) / denom[pick].mean(axis=1)
+    tail = (1 - level) / 2
+    return float(np.quantile(stat, tail)), float(np.quantile(stat, 1 - tail))
+
+
 def ratios(summary: dict, runs: dict | None = None) -> dict:
     """The issue's targets as numbers: STAC Acc vs full (within 15%?), vs window8; STAC total KV / full KV; the Acc
     ratios also per scene (how consistent a small difference is)."""
@@ -348,7 +363,11 @@ def ratios(summary: dict, runs: dict | None = None) -> dict:
     for other in (FULL_NAME, "window8", "window_eq"):
         both = sorted(set(runs.get("stac", {})) & set(runs.get(other, {})))
         if both:
-            out[f"stac_acc_over_{other}_per_scene"] = [runs["stac"][k]["acc"] / runs[other][k]["acc"] for k in both]
+            stac_acc = [runs["stac"][k]["acc"] for k in both]
+            other_acc = [runs[other][k]["acc"] for k in both]
+            out[f"stac_acc_over_{other}_per_scene"] = [a / b for a, b in zip(stac_acc, other_acc)]
+            if len(both) > 1:
+                out[f"stac_acc_over_{other}_90pct"] = list(bootstrap_ratio_interval(stac_acc, other_acc))
     if st:
         out["stac_voxel_store_empty"] = bool(st["voxel_bytes_last"] == 0)
     if st and full:
@@ -439,7 +458,15 @@ def revisit_table(summary: dict, runs: dict) -> str:
 
 def ratio_lines(r: dict, meta: dict) -> str:
     out = []
-    per = lambda k: (" (per scene: " + ", ".join(f"{x:.3f}" for x in r[k]) + ")") if k in r else ""  # noqa: E731
+    def per(key: str) -> str:
+        if key not in r:
+            return ""
+        text = " (per scene: " + ", ".join(f"{x:.3f}" for x in r[key])
+        interval = key.replace("_per_scene", "_90pct")
+        if interval in r:
+            text += f"; 90% scene-bootstrap interval {r[interval][0]:.3f}–{r[interval][1]:.3f}"
+        return text + ")"
+
     if "stac_acc_over_full" in r:
         out.append(f"- STAC Acc / full Acc = {r['stac_acc_over_full']:.3f}{per('stac_acc_over_full_per_scene')} "
                    f"(target ≤ 1.15: {'met' if r['stac_acc_within_15pct_of_full'] else 'NOT met'})")

@@ -126,3 +126,29 @@ def test_bad_arguments_are_refused():
     assert chunk1.stac_options.conf_threshold == 1.5 and chunk1.stac_options.chunk_size == 1  # the ablation wins
     with pytest.raises(ValueError, match="training split"):
         qvm.make_long_stream(5, 4, 28, 28, 1.0)
+
+
+def test_scene_bootstrap_interval():
+    # two scenes: a resample is (a, a), (a, b), (b, a) or (b, b) with chances 1/4, 1/2, 1/4, so the 5% and 95%
+    # quantiles are the all-a and all-b ratios
+    low, high = qvm.bootstrap_ratio_interval([1.0, 3.0], [1.0, 2.0])
+    assert (low, high) == (pytest.approx(1.0), pytest.approx(1.5))
+    # equal per-scene ratios: every resample gives that ratio
+    assert qvm.bootstrap_ratio_interval([2.0, 4.0, 6.0], [1.0, 2.0, 3.0]) == (pytest.approx(2.0), pytest.approx(2.0))
+    # the interval holds the ratio of means and narrows as the same spread is seen on more scenes
+    rng = np.random.default_rng(3)
+    den = rng.uniform(0.3, 0.5, 6)
+    num = den * rng.uniform(0.9, 1.3, 6)
+    few = qvm.bootstrap_ratio_interval(num, den)
+    many = qvm.bootstrap_ratio_interval(np.tile(num, 8), np.tile(den, 8))
+    assert few[0] < num.mean() / den.mean() < few[1]
+    assert many[1] - many[0] < 0.6 * (few[1] - few[0])
+    with pytest.raises(ValueError, match="paired"):
+        qvm.bootstrap_ratio_interval([1.0, 2.0], [1.0])
+    runs = {name: {str(k): {"acc": a} for k, a in enumerate(accs)}
+            for name, accs in (("stac", num), ("full", den))}
+    summary = {name: {"acc": float(np.mean([r["acc"] for r in by.values()])), "kv_bytes_total_last": 1.0,
+                      "voxel_bytes_last": 1.0} for name, by in runs.items()}
+    out = qvm.ratios(summary, runs)
+    assert out["stac_acc_over_full_90pct"] == list(few)
+    assert "90% scene-bootstrap interval" in qvm.ratio_lines(out, {"frames": 6})
