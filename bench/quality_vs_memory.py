@@ -5,6 +5,12 @@
     PYTHONPATH=. python bench/quality_vs_memory.py --checkpoint CKPT --resume --write-results   # finish a run
     PYTHONPATH=. python bench/quality_vs_memory.py --checkpoint CKPT --stac-option conf_threshold=1.5 \
         --out /tmp/q.json --png /tmp/q.png                   # a diagnostic: every STAC policy with one option changed
+    PYTHONPATH=. python bench/quality_vs_memory.py --checkpoint CKPT --scenes 12 --scene-seed 1003000 \
+        --policies stac,full,window8,window_eq --out /tmp/q12.json --png /tmp/q12.png   # how issue 8 is judged
+
+Issue 8's long-loop targets are judged on 12 scenes (seeds 1003000-1003011, fixed before the shipped model was
+scored on them; bench/RESULTS.md "Pre-registered confirmation"): on 2 scenes the per-scene ratios swing by +-0.15.
+Each Acc ratio is printed with its per-scene values and a 90% paired scene-bootstrap interval.
 
 Streams. `--scenes` held-out scenes of the training generator (`stac_jax.eval.synthetic.training`, seeds from
 `--scene-seed`, default the first held-out seed 10**6): its room, boxes, texture, field of view and photometric
@@ -36,7 +42,8 @@ error (after the sequence's Sim(3)), plotted against the frame index.
 
 Writes bench/results/quality_vs_memory.json after every (policy, scene) run, so a killed run keeps what
 finished (`--resume` skips them), bench/results/quality_vs_memory.png, prints the Table-1 layout and the issue's
-ratios; `--write-results` puts the table into bench/RESULTS.md under "Quality under compression (issue 8)".
+ratios; `--write-results` puts the table into bench/RESULTS.md under "Quality under compression (issue 8)" (it
+replaces that section's lead text, up to its first ### subsection, and keeps the subsections).
 """
 from __future__ import annotations
 
@@ -485,14 +492,18 @@ def ratio_lines(r: dict, meta: dict) -> str:
 
 
 def write_results_md(text: str, path: str = RESULTS_MD) -> None:
-    """Replace (or append) the section "Quality under compression (issue 8)" of bench/RESULTS.md with `text`."""
+    """Replace (or append) the lead text of the section "Quality under compression (issue 8)" of bench/RESULTS.md
+    with `text`: everything up to the section's first ### subsection or the next ## section, whichever comes first
+    (the subsections, earlier runs written by hand, are kept)."""
     old = open(path).read() if os.path.exists(path) else "# Benchmark results\n"
     start = old.find(SECTION)
     body = f"{SECTION}\n\n{text.rstrip()}\n"
     if start < 0:
         new = old.rstrip() + "\n\n" + body
     else:
-        nxt = old.find("\n## ", start + len(SECTION))
+        ends = [i for i in (old.find("\n## ", start + len(SECTION)), old.find("\n### ", start + len(SECTION)))
+                if i >= 0]
+        nxt = min(ends) if ends else -1
         new = old[:start] + body + ("" if nxt < 0 else "\n" + old[nxt + 1:])
     with open(path + ".tmp", "w") as f:
         f.write(new)

@@ -109,6 +109,10 @@ def test_results_section_is_replaced_not_duplicated(tmp_path):
     md.write_text(f"# R\n\n{qvm.SECTION}\n\nold\n\n## Later\n\nkeep\n")
     qvm.write_results_md("new", str(md))
     assert md.read_text() == f"# R\n\n{qvm.SECTION}\n\nnew\n\n## Later\n\nkeep\n"
+    # the section's ### subsections (earlier runs, written by hand) are kept
+    md.write_text(f"# R\n\n{qvm.SECTION}\n\nold\n\n### Run 1\n\nkept\n\n## Later\n\nkeep\n")
+    qvm.write_results_md("new", str(md))
+    assert md.read_text() == f"# R\n\n{qvm.SECTION}\n\nnew\n\n### Run 1\n\nkept\n\n## Later\n\nkeep\n"
 
 
 def test_bad_arguments_are_refused():
