@@ -1,11 +1,14 @@
-"""bench/train_depth_diagnosis.py and bench/train_pose_probe.py: the probe recovers what is there and nothing
-else; the depth diagnosis runs on the shipped model and its numbers are in range."""
+"""bench/train_depth_diagnosis.py, bench/train_pose_probe.py and bench/train_log_summary.py: the probe recovers
+what is there and nothing else; the depth diagnosis runs on the shipped model and its numbers are in range; the
+log summary reads a run's steps, times and loss medians."""
 from __future__ import annotations
 
+import json
 import os
 import sys
 
 import numpy as np
+import pytest
 
 import stac_jax
 from stac_jax.cli import DEMO_CHECKPOINT
@@ -38,3 +41,23 @@ def test_depth_diagnosis_runs_on_the_shipped_model():
         assert 0.0 < r[key] < 1.0, key
     assert 0.0 < r["edge_pixel_fraction"] < 1.0
     assert 40.0 < r["fov_true_deg"][0] < 90.0 and 0.0 < r["fov_pred_deg"][0] < 180.0
+
+
+def test_train_log_summary_reads_a_run(tmp_path):
+    import train_log_summary as tls
+
+    entries = [{"step": i + 1, "time_s": 60.0 if i == 0 else 1.0 + 0.1 * (i % 2), "objective": 10.0 - i,
+                "depth_reg": float(i), "point_reg": 2.0 * i, "skipped": float(i == 3)} for i in range(10)]
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "log.json").write_text(json.dumps({"config": {"size": "tiny"}, "entries": entries}))
+    out = tls.main([f"a={run}", "--last", "3", "--out", str(tmp_path / "s.json")])
+    row = out["a"]
+    assert row["steps"] == 10 and row["size"] == "tiny" and row["skipped"] == 1
+    assert row["first_step_s"] == 60.0 and row["step_seconds"] == pytest.approx(9 * 1.0 + 0.5)  # steps 2-10, 5 of them odd
+    assert row["depth_reg"] == 8.0 and row["point_reg"] == 16.0 and row["objective"] == 2.0  # medians of 7, 8, 9
+    assert json.loads((tmp_path / "s.json").read_text())["a"]["steps"] == 10
+    with pytest.raises(FileNotFoundError, match="no log.json"):
+        tls.main([f"b={tmp_path}", "--out", str(tmp_path / "t.json")])
+    with pytest.raises(SystemExit):
+        tls.main([str(run)])
