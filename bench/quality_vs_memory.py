@@ -355,6 +355,8 @@ def bootstrap_ratio_interval(numer: list[float], denom: list[float], level: floa
         raise ValueError(f"paired per-scene values needed, got shapes {numer.shape} and {denom.shape}")
     if not 0 < level < 1:
         raise ValueError(f"level must be in (0, 1), got {level}")
+    if draws < 1:
+        raise ValueError(f"draws must be >= 1, got {draws}")
     pick = np.random.default_rng(seed).integers(0, numer.size, size=(draws, numer.size))
     stat = numer[pick].mean(axis=1) / denom[pick].mean(axis=1)
     tail = (1 - level) / 2

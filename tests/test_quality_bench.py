@@ -149,6 +149,8 @@ def test_scene_bootstrap_interval():
     assert many[1] - many[0] < 0.6 * (few[1] - few[0])
     with pytest.raises(ValueError, match="paired"):
         qvm.bootstrap_ratio_interval([1.0, 2.0], [1.0])
+    with pytest.raises(ValueError, match="draws"):
+        qvm.bootstrap_ratio_interval([1.0, 2.0], [1.0, 2.0], draws=0)
     runs = {name: {str(k): {"acc": a} for k, a in enumerate(accs)}
             for name, accs in (("stac", num), ("full", den))}
     summary = {name: {"acc": float(np.mean([r["acc"] for r in by.values()])), "kv_bytes_total_last": 1.0,

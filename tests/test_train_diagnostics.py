@@ -47,7 +47,7 @@ def test_train_log_summary_reads_a_run(tmp_path):
     import train_log_summary as tls
 
     entries = [{"step": i + 1, "time_s": 60.0 if i == 0 else 1.0 + 0.1 * (i % 2), "objective": 10.0 - i,
-                "depth_reg": float(i), "point_reg": 2.0 * i, "skipped": float(i == 3)} for i in range(10)]
+                "depth_reg": float(i * i), "point_reg": 2.0 * i, "skipped": float(i == 3)} for i in range(10)]
     run = tmp_path / "run"
     run.mkdir()
     (run / "log.json").write_text(json.dumps({"config": {"size": "tiny"}, "entries": entries}))
@@ -55,7 +55,8 @@ def test_train_log_summary_reads_a_run(tmp_path):
     row = out["a"]
     assert row["steps"] == 10 and row["size"] == "tiny" and row["skipped"] == 1
     assert row["first_step_s"] == 60.0 and row["step_seconds"] == pytest.approx(9 * 1.0 + 0.5)  # steps 2-10, 5 of them odd
-    assert row["depth_reg"] == 8.0 and row["point_reg"] == 16.0 and row["objective"] == 2.0  # medians of 7, 8, 9
+    # medians of the last 3 steps (7, 8, 9): depth 49, 64, 81 has median 64 and mean 64.67
+    assert row["depth_reg"] == 64.0 and row["point_reg"] == 16.0 and row["objective"] == 2.0
     assert json.loads((tmp_path / "s.json").read_text())["a"]["steps"] == 10
     with pytest.raises(FileNotFoundError, match="no log.json"):
         tls.main([f"b={tmp_path}", "--out", str(tmp_path / "t.json")])
