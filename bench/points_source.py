@@ -1,0 +1,73 @@
+"""Which output makes the better point cloud: the point head, or the depth map unprojected with the predicted camera?
+
+    PYTHONPATH=. python bench/points_source.py [--checkpoint DIR] [--frames DIR] [--out bench/out/points_source.json]
+
+Streams the frames (default: the bundled sample, which has a `ground_truth.npz`) with the default job's cache (STAC,
+4-frame chunks) and scores two point clouds of the same run against the ground truth with `ground_truth.score`
+(median scale + ICP, the README's protocol): the point head's `world_points`, and each frame's depth unprojected
+with its predicted intrinsics and extrinsics (`model.geometry.unproject_depth`; VGGT's demo offers both and
+defaults to the depth branch). `stac-jax reconstruct` exports the point head's cloud; this says what the other one
+would score. Writes the JSON to --out and prints it.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+
+import numpy as np
+from PIL import Image
+
+import stac_jax
+from stac_jax.cli import DEMO_CHECKPOINT, DEMO_FRAMES
+from stac_jax.ground_truth import FILE_NAME, load_ground_truth, score
+from stac_jax.io import list_images
+from stac_jax.model.geometry import unproject_depth
+
+
+def stream(model, images: list[np.ndarray]) -> dict[str, np.ndarray]:
+    """depth [S, H, W], world_points [S, H, W, 3], extrinsic [S, 3, 4], intrinsic [S, 3, 3] of the default job."""
+    session = stac_jax.Session(model, stac_jax.CacheConfig.stac(), 4)
+    results = []
+    for image in images:
+        results += session.push(image)
+    results += session.flush()
+    fields = ("depth", "world_points", "extrinsic", "intrinsic")
+    return {f: np.stack([np.asarray(getattr(r, f)) for r in results]) for f in fields}
+
+
+def depth_points(pred: dict[str, np.ndarray]) -> np.ndarray:
+    """Each frame's depth map unprojected with its own predicted camera: [S, H, W, 3] in the first camera's frame."""
+    intrinsic = pred["intrinsic"]
+    if not np.all(np.isfinite(intrinsic)) or np.any(intrinsic[:, [0, 1], [0, 1]] <= 0):
+        raise ValueError("the model predicted a non-finite or non-positive focal length; the depth branch needs one")
+    return np.stack([unproject_depth(d, e, k) for d, e, k in zip(pred["depth"], pred["extrinsic"], intrinsic)])
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--checkpoint", default=DEMO_CHECKPOINT)
+    ap.add_argument("--frames", default=DEMO_FRAMES, help=f"a folder of frames with its {FILE_NAME}")
+    ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "out", "points_source.json"))
+    args = ap.parse_args(argv)
+    model = stac_jax.load(args.checkpoint)
+    truth = load_ground_truth(os.path.join(args.frames, FILE_NAME))
+    images = [np.asarray(Image.open(p).convert("RGB"), np.float32) / 255.0 for p in list_images(args.frames)]
+    pred = stream(model, images)
+    result = {"checkpoint": os.path.abspath(args.checkpoint), "frames": os.path.abspath(args.frames),
+              "cache": "stac", "chunk": 4, "protocol": "ground_truth.score: median scale + ICP"}
+    for name, points in (("point_head", pred["world_points"]), ("depth_and_camera", depth_points(pred))):
+        result[name] = score(truth, pred["depth"], points, pred["extrinsic"])["points"]
+    result["acc_ratio_depth_over_head"] = result["depth_and_camera"]["acc_m"] / result["point_head"]["acc_m"]
+    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+    with open(args.out, "w") as f:
+        json.dump(result, f, indent=1)
+    for name in ("point_head", "depth_and_camera"):
+        p = result[name]
+        print(f"{name:17s} Acc {p['acc_m']:.3f} m  Comp {p['comp_m']:.3f} m  NC {p['nc']:.3f}  ({p['points']} points)")
+    print(f"Acc depth+camera / point head = {result['acc_ratio_depth_over_head']:.3f}; wrote {args.out}")
+    return result
+
+
+if __name__ == "__main__":
+    main()
