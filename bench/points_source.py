@@ -1,13 +1,15 @@
 """Which output makes the better point cloud: the point head, or the depth map unprojected with the predicted camera?
 
     PYTHONPATH=. python bench/points_source.py [--checkpoint DIR] [--frames DIR] [--out bench/out/points_source.json]
+    PYTHONPATH=. python bench/points_source.py --heldout 24     # bench/heldout_quality.py's 24 held-out sequences
 
 Streams the frames (default: the bundled sample, which has a `ground_truth.npz`) with the default job's cache (STAC,
 4-frame chunks) and scores two point clouds of the same run against the ground truth with `ground_truth.score`
 (median scale + ICP, the README's protocol): the point head's `world_points`, and each frame's depth unprojected
 with its predicted intrinsics and extrinsics (`model.geometry.unproject_depth`; VGGT's demo offers both and
 defaults to the depth branch). `stac-jax reconstruct` exports the point head's cloud; this says what the other one
-would score. Writes the JSON to --out and prints it.
+would score. `--heldout N` scores bench/heldout_quality.py's first N held-out sequences (16 frames each) instead of
+the frames folder, and reports the means. Writes the JSON to --out and prints it.
 """
 from __future__ import annotations
 
@@ -22,7 +24,11 @@ import stac_jax
 from stac_jax.cli import DEMO_CHECKPOINT, DEMO_FRAMES
 from stac_jax.ground_truth import FILE_NAME, load_ground_truth, score
 from stac_jax.io import list_images
+from stac_jax.eval.synthetic.training import HELD_OUT_START, make_sequence
+from stac_jax.ground_truth import GroundTruth
 from stac_jax.model.geometry import unproject_depth
+
+HELD_OUT_FIRST_SEED = HELD_OUT_START + 2000  # bench/heldout_quality.py's FIRST_SEED
 
 
 def stream(model, images: list[np.ndarray]) -> dict[str, np.ndarray]:
@@ -44,27 +50,46 @@ def depth_points(pred: dict[str, np.ndarray]) -> np.ndarray:
     return np.stack([unproject_depth(d, e, k) for d, e, k in zip(pred["depth"], pred["extrinsic"], intrinsic)])
 
 
+def score_both(truth, pred: dict[str, np.ndarray]) -> dict:
+    """The point error of the point head's cloud and of the depth branch's, for one sequence."""
+    return {name: score(truth, pred["depth"], points, pred["extrinsic"])["points"]
+            for name, points in (("point_head", pred["world_points"]), ("depth_and_camera", depth_points(pred)))}
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--checkpoint", default=DEMO_CHECKPOINT)
     ap.add_argument("--frames", default=DEMO_FRAMES, help=f"a folder of frames with its {FILE_NAME}")
+    ap.add_argument("--heldout", type=int, default=0, help="score this many held-out sequences instead")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "out", "points_source.json"))
     args = ap.parse_args(argv)
     model = stac_jax.load(args.checkpoint)
-    truth = load_ground_truth(os.path.join(args.frames, FILE_NAME))
-    images = [np.asarray(Image.open(p).convert("RGB"), np.float32) / 255.0 for p in list_images(args.frames)]
-    pred = stream(model, images)
-    result = {"checkpoint": os.path.abspath(args.checkpoint), "frames": os.path.abspath(args.frames),
-              "cache": "stac", "chunk": 4, "protocol": "ground_truth.score: median scale + ICP"}
-    for name, points in (("point_head", pred["world_points"]), ("depth_and_camera", depth_points(pred))):
-        result[name] = score(truth, pred["depth"], points, pred["extrinsic"])["points"]
+    result = {"checkpoint": os.path.abspath(args.checkpoint), "cache": "stac", "chunk": 4,
+              "protocol": "ground_truth.score: median scale + ICP"}
+    if args.heldout:
+        size = model.config.img_size
+        per_seq = []
+        for i in range(args.heldout):
+            seq = make_sequence(HELD_OUT_FIRST_SEED + i, 16, size, size)
+            truth = GroundTruth(np.where(seq.valid, seq.depth, 0.0), seq.intrinsic.astype(np.float64),
+                                seq.extrinsic.astype(np.float64))
+            per_seq.append({"seed": HELD_OUT_FIRST_SEED + i, **score_both(truth, stream(model, list(seq.images)))})
+        result["sequences"] = per_seq
+        for name in ("point_head", "depth_and_camera"):
+            result[name] = {k: float(np.mean([s[name][k] for s in per_seq])) for k in ("acc_m", "comp_m", "nc")}
+            result[name]["points"] = f"mean of {len(per_seq)} sequences"
+    else:
+        truth = load_ground_truth(os.path.join(args.frames, FILE_NAME))
+        images = [np.asarray(Image.open(p).convert("RGB"), np.float32) / 255.0 for p in list_images(args.frames)]
+        result["frames"] = os.path.abspath(args.frames)
+        result.update(score_both(truth, stream(model, images)))
     result["acc_ratio_depth_over_head"] = result["depth_and_camera"]["acc_m"] / result["point_head"]["acc_m"]
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     with open(args.out, "w") as f:
         json.dump(result, f, indent=1)
     for name in ("point_head", "depth_and_camera"):
         p = result[name]
-        print(f"{name:17s} Acc {p['acc_m']:.3f} m  Comp {p['comp_m']:.3f} m  NC {p['nc']:.3f}  ({p['points']} points)")
+        print(f"{name:17s} Acc {p['acc_m']:.3f} m  Comp {p['comp_m']:.3f} m  NC {p['nc']:.3f}  ({p['points']}{' points' * isinstance(p['points'], int)})")
     print(f"Acc depth+camera / point head = {result['acc_ratio_depth_over_head']:.3f}; wrote {args.out}")
     return result
 
