@@ -18,26 +18,19 @@ import json
 import os
 
 import numpy as np
-from PIL import Image
 
+import heldout_quality as hq  # bench/ is on sys.path when this script runs
 import stac_jax
 from stac_jax.cli import DEMO_CHECKPOINT, DEMO_FRAMES
+from stac_jax.eval.synthetic.training import make_sequence
 from stac_jax.ground_truth import FILE_NAME, load_ground_truth, score
-from stac_jax.io import list_images
-from stac_jax.eval.synthetic.training import HELD_OUT_START, make_sequence
-from stac_jax.ground_truth import GroundTruth
+from stac_jax.io import list_images, read_rgb
 from stac_jax.model.geometry import unproject_depth
 
-HELD_OUT_FIRST_SEED = HELD_OUT_START + 2000  # bench/heldout_quality.py's FIRST_SEED
 
-
-def stream(model, images: list[np.ndarray]) -> dict[str, np.ndarray]:
+def stream(model, images) -> dict[str, np.ndarray]:
     """depth [S, H, W], world_points [S, H, W, 3], extrinsic [S, 3, 4], intrinsic [S, 3, 3] of the default job."""
-    session = stac_jax.Session(model, stac_jax.CacheConfig.stac(), 4)
-    results = []
-    for image in images:
-        results += session.push(image)
-    results += session.flush()
+    results = list(stac_jax.stream(list(images), model, stac_jax.CacheConfig.stac(), 4))
     fields = ("depth", "world_points", "extrinsic", "intrinsic")
     return {f: np.stack([np.asarray(getattr(r, f)) for r in results]) for f in fields}
 
@@ -70,17 +63,15 @@ def main(argv=None) -> dict:
         size = model.config.img_size
         per_seq = []
         for i in range(args.heldout):
-            seq = make_sequence(HELD_OUT_FIRST_SEED + i, 16, size, size)
-            truth = GroundTruth(np.where(seq.valid, seq.depth, 0.0), seq.intrinsic.astype(np.float64),
-                                seq.extrinsic.astype(np.float64))
-            per_seq.append({"seed": HELD_OUT_FIRST_SEED + i, **score_both(truth, stream(model, list(seq.images)))})
+            seq = make_sequence(hq.FIRST_SEED + i, 16, size, size)
+            per_seq.append({"seed": hq.FIRST_SEED + i, **score_both(hq._truth(seq), stream(model, seq.images))})
         result["sequences"] = per_seq
         for name in ("point_head", "depth_and_camera"):
             result[name] = {k: float(np.mean([s[name][k] for s in per_seq])) for k in ("acc_m", "comp_m", "nc")}
             result[name]["points"] = f"mean of {len(per_seq)} sequences"
     else:
         truth = load_ground_truth(os.path.join(args.frames, FILE_NAME))
-        images = [np.asarray(Image.open(p).convert("RGB"), np.float32) / 255.0 for p in list_images(args.frames)]
+        images = [read_rgb(path) for path in list_images(args.frames)]
         result["frames"] = os.path.abspath(args.frames)
         result.update(score_both(truth, stream(model, images)))
     result["acc_ratio_depth_over_head"] = result["depth_and_camera"]["acc_m"] / result["point_head"]["acc_m"]
@@ -89,7 +80,8 @@ def main(argv=None) -> dict:
         json.dump(result, f, indent=1)
     for name in ("point_head", "depth_and_camera"):
         p = result[name]
-        print(f"{name:17s} Acc {p['acc_m']:.3f} m  Comp {p['comp_m']:.3f} m  NC {p['nc']:.3f}  ({p['points']}{' points' * isinstance(p['points'], int)})")
+        count = f"{p['points']} points" if isinstance(p["points"], int) else p["points"]
+        print(f"{name:17s} Acc {p['acc_m']:.3f} m  Comp {p['comp_m']:.3f} m  NC {p['nc']:.3f}  ({count})")
     print(f"Acc depth+camera / point head = {result['acc_ratio_depth_over_head']:.3f}; wrote {args.out}")
     return result
 
