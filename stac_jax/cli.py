@@ -43,6 +43,9 @@ def _add_reconstruct(sub):
     p.add_argument("--max-points", type=int, default=2_000_000,
                    help="bound of points.ply: the voxel grid coarsens to stay under it (bounded host memory)")
     p.add_argument("--mode", default="crop", choices=["crop", "pad"], help="preprocessing of non-/14 sizes")
+    p.add_argument("--points-from", default="depth", choices=["depth", "head"],
+                   help="points.ply and the scored cloud: depth maps unprojected with the predicted cameras "
+                        "(default, as VGGT's demos) or the point head's world points")
     p.add_argument("--checkpoint-every", type=int, default=64,
                    help="frames between resume checkpoints (at chunk boundaries)")
     p.add_argument("--force", action="store_true", help="replace existing results (or an interrupted run) whole")
@@ -63,6 +66,7 @@ def _add_view(sub):
 
 
 def _run_reconstruct(args) -> int:
+    from stac_jax.export.point_source import parse_point_source
     from stac_jax.ground_truth import report_lines
     from stac_jax.reconstruct import AUTO, JobOptions, reconstruct
 
@@ -72,7 +76,7 @@ def _run_reconstruct(args) -> int:
     inputs = args.inputs[0] if len(args.inputs) == 1 else args.inputs
     options = JobOptions(cache=args.cache, chunk_size=args.chunk_size, dtype=args.dtype,
                          conf_percentile=args.conf_percentile, mode=args.mode, max_voxels=args.max_points,
-                         checkpoint_every=args.checkpoint_every)
+                         checkpoint_every=args.checkpoint_every, points_from=parse_point_source(args.points_from))
     try:
         stats = reconstruct(inputs, args.checkpoint, args.out, options, start=args.start, stride=args.stride,
                             max_frames=args.max_frames, force=args.force, resume=args.resume,

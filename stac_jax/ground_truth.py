@@ -36,6 +36,7 @@ from stac_jax.model.geometry import camera_to_world
 FILE_NAME = "ground_truth.npz"  # next to the frames: a folder input holding one is scored automatically
 FORMAT = "stac-jax-ground-truth"
 VERSION = 1
+POINT_SOURCE_NAMES = {"head": "point head", "depth": "depth + camera"}  # `points["source"]` -> printed name
 MAX_CLOUD_POINTS = 60_000  # Acc / Comp on a regular pixel subsample of at most this many points
 DEPTH_EVAL = DepthEvalConfig(max_depth=None, post_clip_max=None, align=DepthAlign.SCALE)
 _ARRAYS = {"depth": 3, "intrinsic": 3, "extrinsic": 3, "camera_to_world": 3}
@@ -259,6 +260,7 @@ def report_lines(err: dict) -> list[str]:
     if "skipped" in p:
         lines.append(f"  points  not scored: {p['skipped']}")
     else:
+        source = POINT_SOURCE_NAMES[p.get("source", "head")]
         lines.append(f"  points  Acc {p['acc_m']:.3f} m  Comp {p['comp_m']:.3f} m  NC {p['nc']:.3f} "
-                     f"(point head, median-scaled + ICP, {p['points']} points)")
+                     f"({source}, median-scaled + ICP, {p['points']} points)")
     return lines

@@ -26,6 +26,7 @@ from stac_jax.config import CacheConfig
 from stac_jax.export.colmap import finite_intrinsics, write_colmap
 from stac_jax.export.frames import read_cameras, read_frame, write_frame
 from stac_jax.export.outdir import OutputDir
+from stac_jax.export.point_source import PointSource, frame_points
 from stac_jax.export.points import PointAccumulator
 from stac_jax.export.preview import write_preview
 from stac_jax.export.scene import write_glb
@@ -53,6 +54,7 @@ class JobOptions:
     conf_percentile: float = 50.0
     mode: str = "crop"
     max_voxels: int = 2_000_000
+    points_from: PointSource = PointSource.DEPTH  # what points.ply and the scored cloud are made of
     checkpoint_every: int = 64  # frames between resume checkpoints (rounded up to a chunk boundary)
 
     def check(self) -> None:
@@ -65,6 +67,8 @@ class JobOptions:
             raise ValueError(f"--max-points must be >= 1, got {self.max_voxels}")
         if self.checkpoint_every < 1:
             raise ValueError(f"--checkpoint-every must be >= 1, got {self.checkpoint_every}")
+        if not isinstance(self.points_from, PointSource):
+            raise ValueError(f"points_from must be a PointSource, got {self.points_from!r}")
         if self.dtype not in ("float32", "bfloat16"):
             raise ValueError(f"--dtype must be float32 or bfloat16, got {self.dtype!r}")
 
@@ -101,12 +105,13 @@ def reconstruct(inputs, checkpoint, out_dir, options: JobOptions = JobOptions(),
     job = {"inputs": list(source.files), "frame_ids": list(source.frame_ids), "checkpoint": os.path.abspath(
         os.fspath(checkpoint)), **dataclasses.asdict(options)}
     job.pop("checkpoint_every")
+    job["points_from"] = options.points_from.value
     root = out.begin()
     try:
         stats = _run(root, source, session, job, options, resume, progress)
         stats["checkpoint"], stats["inputs"] = os.fspath(checkpoint), _describe(inputs)
         if truth is not None:
-            stats["ground_truth"] = _score(os.path.join(root, "frames"), stats["frames"], truth)
+            stats["ground_truth"] = _score(os.path.join(root, "frames"), stats["frames"], truth, options.points_from)
         with open(os.path.join(root, "stats.json"), "w") as f:
             json.dump(stats, f, indent=1)
         shutil.rmtree(os.path.join(root, RESUME_DIR), ignore_errors=True)
@@ -118,15 +123,17 @@ def reconstruct(inputs, checkpoint, out_dir, options: JobOptions = JobOptions(),
     return stats
 
 
-def _score(frames_dir, n: int, truth) -> dict:
-    """The error of the written frames 0..n-1 against their ground truth."""
+def _score(frames_dir, n: int, truth, source: PointSource) -> dict:
+    """The error of the written frames 0..n-1 against their ground truth (the points: the exported `source`'s)."""
     depth, points, ext = [], [], []
     for i in range(n):
         f = read_frame(frames_dir, i)
         depth.append(f["depth"])
-        points.append(f["world_points"])
+        points.append(frame_points(source, f, f["depth"].shape)[0])
         ext.append(f["extrinsic"])
-    return score(truth.select(range(n)), np.stack(depth), np.stack(points), np.stack(ext))
+    err = score(truth.select(range(n)), np.stack(depth), np.stack(points), np.stack(ext))
+    err["points"]["source"] = source.value
+    return err
 
 
 def _describe(inputs) -> str | list[str]:
@@ -185,7 +192,8 @@ def _run(root, source, session, job, options: JobOptions, resume: bool, progress
         nonlocal last
         for r in results:
             write_frame(frames_dir, r)
-            acc.add(r.world_points, r.image, r.world_points_conf)
+            points, conf, _ = frame_points(options.points_from, r, hw)
+            acc.add(points, r.image, conf)
             steps.append(r.stats["step_ms"])
             last = r.stats
 
@@ -209,7 +217,7 @@ def _run(root, source, session, job, options: JobOptions, resume: bool, progress
     return {"cameras_with_replaced_intrinsics": replaced,
         "frames": n, "frames_resumed": done, "height": source.height, "width": source.width,
         "cache": session.cache_config.policy.value, "chunk_size": session.chunk_size, "dtype": options.dtype,
-        "points_written": len(acc.keys), "voxel_size": acc.voxel, "conf_percentile": options.conf_percentile,
+        "points_from": options.points_from.value, "points_written": len(acc.keys), "voxel_size": acc.voxel, "conf_percentile": options.conf_percentile,
         "seconds": elapsed, "fps": (n - done) / elapsed if elapsed > 0 else 0.0,
         "step_ms_mean": float(np.mean(steps)) if steps else 0.0,
         "step_ms_median": float(np.median(steps)) if steps else 0.0,

@@ -122,10 +122,14 @@ def readme_block(stats: dict) -> str:
     prose = (f"That is depth AbsRel {d['abs_rel']:.3f} and δ<1.25 {d['delta_125']:.3f} after one scale for the whole "
         f"sequence, camera ATE {c['ate_percent']:.1f}% of the {c['path_length_m']:.2f} m path after a Sim(3) "
         f"alignment (a prediction without motion scores {c['ate_no_motion_m']:.2f} m, this one {c['ate_m']:.2f} m), "
-        f"and the point head's accuracy / completeness (Acc {p['acc_m']:.2f} m, Comp {p['comp_m']:.2f} m) "
+        f"and the accuracy / completeness of the cloud ({CLOUD_NAMES[p.get('source', 'head')]}: Acc "
+        f"{p['acc_m']:.2f} m, Comp {p['comp_m']:.2f} m) "
         f"after median scaling and ICP, for the model after {steps} training steps. Issue 8's targets for held-out "
         f"sequences (AbsRel <= 0.10, δ<1.25 >= 0.90, ATE <= 5%): this sample {verdict}.")
     return "\n".join(["```", *report_lines(err), "```", "", textwrap.fill(prose, 115, break_on_hyphens=False), ""])
+
+
+CLOUD_NAMES = {"depth": "the depth maps unprojected with the predicted cameras", "head": "the point head's"}
 
 
 def read_model_steps(checkpoint) -> int | str:

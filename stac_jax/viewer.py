@@ -1,11 +1,13 @@
 """`stac-jax view OUT`: serve a reconstruction in the browser with viser (points, cameras, a frame slider).
 
 The server binds to 127.0.0.1 only. The scene is in the first camera's frame (OpenCV: y down), so the viewer's
-up direction is -y. The slider picks a frame: its camera is highlighted and its own confident points are shown
-over the accumulated cloud; cameras after it are hidden.
+up direction is -y. The slider picks a frame: its camera is highlighted and its own confident points (from the
+source the run exported, `stats.json`'s `points_from`) are shown over the accumulated cloud; cameras after it are
+hidden.
 """
 from __future__ import annotations
 
+import json
 import math
 import os
 
@@ -13,6 +15,7 @@ import numpy as np
 
 from stac_jax.export.colmap import finite_intrinsics
 from stac_jax.export.frames import read_cameras, read_frame
+from stac_jax.export.point_source import PointSource, frame_points
 from stac_jax.io import read_ply, rotation_to_quaternion
 from stac_jax.model.geometry import camera_to_world
 
@@ -40,12 +43,27 @@ def load_scene(out, max_points: int) -> dict:
     ext, intr = read_cameras(os.path.join(out, "frames"), n)
     hw = read_frame(os.path.join(out, "frames"), 0)["depth"].shape
     return {"points": pts, "colors": cols, "c2w": camera_to_world(ext.astype(np.float64)),
-            "intrinsics": finite_intrinsics(intr, hw)[0], "hw": hw, "frames": n, "dir": out}
+            "intrinsics": finite_intrinsics(intr, hw)[0], "hw": hw, "frames": n, "dir": out,
+            "points_from": _point_source(out)}
+
+
+def _point_source(out: str) -> PointSource:
+    """What the run exported (`stats.json`'s `points_from`; folders written before it existed used the head)."""
+    try:
+        with open(os.path.join(out, "stats.json")) as f:
+            name = json.load(f).get("points_from", PointSource.HEAD.value)
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{out}: cannot read stats.json ({e}); write the folder with stac-jax reconstruct") from e
+    try:
+        return PointSource(name)
+    except ValueError:
+        raise ValueError(f"{out}/stats.json: unknown points_from {name!r}") from None
 
 
 def _frame_points(scene: dict, i: int) -> tuple[np.ndarray, np.ndarray]:
     f = read_frame(os.path.join(scene["dir"], "frames"), i)
-    pts, conf, img = f["world_points"].reshape(-1, 3), f["world_points_conf"].reshape(-1), f["image"].reshape(-1, 3)
+    pts, conf, _ = frame_points(scene["points_from"], f, scene["hw"])
+    pts, conf, img = pts.reshape(-1, 3), conf.reshape(-1), f["image"].reshape(-1, 3)
     ok = np.all(np.isfinite(pts), axis=1) & (conf >= np.median(conf))
     idx = np.flatnonzero(ok)[:: max(1, int(ok.sum()) // FRAME_POINTS)]
     return pts[idx], img[idx]

@@ -91,6 +91,40 @@ def test_default_run_writes_every_output_readable_elsewhere(full_run):
     assert pic.shape[1] == 640 and pic.shape[0] > 640 and pic.std() > 10
 
 
+def _cloud_of(frames, points_of, conf_of) -> np.ndarray:
+    """The voxel cloud the job should write from the frames' points and confidences (sorted rows)."""
+    from stac_jax.export.points import PointAccumulator
+
+    acc = PointAccumulator(2_000_000, 0.0, 50.0)
+    for f in frames:
+        acc.add(points_of(f), f["image"] / 255.0, conf_of(f))
+    return np.sort(acc.points()[0], axis=0)
+
+
+def test_points_from_depth_by_default_and_head_on_request(full_run, tmp_path):
+    from stac_jax.export.colmap import finite_intrinsics
+
+    frames = [dict(np.load(full_run / "frames" / f"{i:06d}.npz")) for i in range(FRAMES)]
+
+    def unprojected(f):  # depth * K^-1 [u, v, 1] in camera, then camera-to-world (the 53-degree K if unusable)
+        k = finite_intrinsics(f["intrinsic"][None], (H, W))[0][0]
+        u, v = np.meshgrid(np.arange(W), np.arange(H))
+        rays = np.stack([(u - k[0, 2]) / k[0, 0], (v - k[1, 2]) / k[1, 1], np.ones((H, W))], axis=-1)
+        c2w = camera_to_world(f["extrinsic"].astype(np.float64))
+        return (f["depth"][..., None] * rays) @ c2w[:3, :3].T + c2w[:3, 3]
+
+    stats = json.loads((full_run / "stats.json").read_text())
+    assert stats["points_from"] == "depth"
+    depth_cloud = _cloud_of(frames, unprojected, lambda f: f["depth_conf"])
+    np.testing.assert_allclose(np.sort(read_ply(full_run / "points.ply")[0], axis=0), depth_cloud, atol=1e-4)
+    out = tmp_path / "head"
+    assert _reconstruct("--out", out, "--points-from", "head") == 0
+    assert json.loads((out / "stats.json").read_text())["points_from"] == "head"
+    head_cloud = _cloud_of(frames, lambda f: f["world_points"], lambda f: f["world_points_conf"])
+    np.testing.assert_allclose(np.sort(read_ply(out / "points.ply")[0], axis=0), head_cloud, atol=1e-5)
+    assert head_cloud.shape != depth_cloud.shape or not np.allclose(head_cloud, depth_cloud, atol=1e-2)
+
+
 def test_video_input_with_stride(tmp_path):
     video = tmp_path / "clip.mp4"
     write_mp4(video, np.stack([read_rgb(p) for p in list_images(TINY_FRAMES)]))
@@ -189,6 +223,8 @@ def test_interrupted_run_resumes_bit_identically(full_run, tmp_path, capsys, mon
     assert "pass --resume to continue it" in capsys.readouterr().err
     assert _reconstruct("--out", out, "--resume", "--conf-percentile", "40") == 2
     assert "conf_percentile = 50.0, this one 40.0" in capsys.readouterr().err
+    assert _reconstruct("--out", out, "--resume", "--points-from", "head") == 2
+    assert "points_from = 'depth', this one 'head'" in capsys.readouterr().err
     assert _reconstruct("--out", out, "--resume") == 0
     assert not partial.exists() and sorted(os.listdir(out)) == OUTPUTS
     assert json.loads((out / "stats.json").read_text())["frames_resumed"] == 4  # resumed, not restarted

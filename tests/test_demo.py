@@ -34,7 +34,7 @@ from stac_jax.eval.synthetic.training import HELD_OUT_START, make_sequence
 from stac_jax.ground_truth import (DEPTH_EVAL, FILE_NAME, GroundTruth, load_ground_truth, save_ground_truth,
                                    score)
 from stac_jax.io import list_images
-from stac_jax.model.geometry import camera_to_world
+from stac_jax.model.geometry import camera_to_world, unproject_depth
 from stac_jax.sample import SAMPLE_FRAMES, SAMPLE_SEED, SAMPLE_SIZE, render_sample
 from stac_jax.train.loop import init_params
 from stac_jax.train.sizes import ModelSize, model_config
@@ -172,6 +172,11 @@ def test_ground_truth_file_with_stride_scores_the_frames_it_names(tmp_path, caps
     assert stats["depth"]["delta_125"] == pytest.approx(depth.delta_125)
     assert stats["camera"]["ate_m"] == pytest.approx(pose.ate)
     assert f"AbsRel {depth.abs_rel:.3f}" in printed and f"ATE {pose.ate:.3f} m" in printed
+    # the scored cloud is the exported one: by default the depth maps unprojected with the predicted cameras
+    cloud = np.stack([unproject_depth(g["depth"], g["extrinsic"], g["intrinsic"]) for g in got])
+    points = score(gt, np.stack([g["depth"] for g in got]), cloud, np.stack([g["extrinsic"] for g in got]))["points"]
+    assert stats["points"]["source"] == "depth" and stats["points"]["acc_m"] == pytest.approx(points["acc_m"])
+    assert f"Acc {points['acc_m']:.3f} m" in printed and "(depth + camera, median-scaled + ICP" in printed
 
 
 def _sample_copy(tmp_path, drop_last=False):

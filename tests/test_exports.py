@@ -150,3 +150,40 @@ def test_unusable_intrinsics_are_replaced_and_counted():
     assert n == 2
     np.testing.assert_array_equal(got[0], intr[0])
     np.testing.assert_array_equal(got[1], [[64, 0, 32], [0, 64, 24], [0, 0, 1]])
+
+
+# -- point source -----------------------------------------------------------------------------------------------
+
+
+def _plain_unprojection(depth, ext, k):
+    """Pixel (u, v) at depth d -> camera point d * K^-1 [u, v, 1] -> world R^T (x - t), one pixel at a time."""
+    out = np.zeros(depth.shape + (3,))
+    k_inv, rot, t = np.linalg.inv(k), ext[:, :3], ext[:, 3]
+    for v in range(depth.shape[0]):
+        for u in range(depth.shape[1]):
+            out[v, u] = rot.T @ (depth[v, u] * (k_inv @ [u, v, 1.0]) - t)
+    return out
+
+
+def test_point_source_depth_unprojects_with_the_predicted_camera_and_head_passes_through():
+    from stac_jax.export.point_source import PointSource, frame_points, parse_point_source
+
+    ext, intr = _cameras(2)
+    frame = {"depth": RNG.uniform(1, 4, HW), "depth_conf": RNG.random(HW), "world_points": RNG.random(HW + (3,)),
+             "world_points_conf": RNG.random(HW), "extrinsic": ext[1], "intrinsic": intr[1]}
+    pts, conf, replaced = frame_points(PointSource.DEPTH, frame, HW)
+    np.testing.assert_allclose(pts, _plain_unprojection(frame["depth"], ext[1], intr[1]), rtol=1e-5, atol=1e-5)
+    np.testing.assert_array_equal(conf, frame["depth_conf"])
+    assert not replaced
+    pts, conf, replaced = frame_points(PointSource.HEAD, frame, HW)
+    np.testing.assert_array_equal(pts, frame["world_points"])
+    np.testing.assert_array_equal(conf, frame["world_points_conf"])
+    # an unusable focal length: the 53-degree camera the other exports use, and said so
+    frame["intrinsic"] = np.where(np.eye(3, dtype=bool) & (np.arange(3) == 0), np.inf, intr[1])
+    pts, _, replaced = frame_points(PointSource.DEPTH, frame, HW)
+    np.testing.assert_allclose(pts, _plain_unprojection(frame["depth"], ext[1], [[64, 0, 32], [0, 64, 24], [0, 0, 1]]),
+                               rtol=1e-5, atol=1e-5)
+    assert replaced
+    assert parse_point_source("head") is PointSource.HEAD
+    with pytest.raises(ValueError, match=r"--points-from must be one of \['depth', 'head'\], got 'pointmap'"):
+        parse_point_source("pointmap")

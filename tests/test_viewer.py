@@ -2,6 +2,7 @@
 screenshot must show the points (their colours) and the cameras. The server is always stopped."""
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import socket
@@ -30,10 +31,11 @@ def _chromium() -> str:
     return exe
 
 
-def _scene(out):
+def _scene(out, points_from="depth"):
     """A small reconstruction folder: a magenta cube of points, 3 cameras looking at it."""
     rng = np.random.default_rng(0)
     os.makedirs(out / "frames")
+    (out / "stats.json").write_text(json.dumps({"points_from": points_from}))
     write_ply(out / "points.ply", rng.uniform(-1, 1, (4000, 3)) + [0, 0, 4], np.tile(POINT_RGB, (4000, 1)).astype(np.uint8))
     k = np.array([[40.0, 0, W / 2], [0, 40.0, H / 2], [0, 0, 1]])
     for i in range(3):
@@ -43,6 +45,24 @@ def _scene(out):
             index=i, depth=np.full((H, W), 3.0), depth_conf=np.ones((H, W)), world_points=pts,
             world_points_conf=np.ones((H, W)), intrinsic=k, extrinsic=ext,
             image=np.broadcast_to(np.array(FRAME_RGB) / 255.0, (H, W, 3))))
+
+
+def test_selected_frame_points_come_from_the_exported_source(tmp_path):
+    from stac_jax.export.frames import read_frame
+    from stac_jax.model.geometry import unproject_depth
+    from stac_jax.viewer import _frame_points, load_scene
+
+    for source in ("depth", "head"):
+        _scene(tmp_path / source, source)
+        scene = load_scene(tmp_path / source, 10_000)
+        f = read_frame(tmp_path / source / "frames", 2)
+        expect = unproject_depth(f["depth"], f["extrinsic"], f["intrinsic"]) if source == "depth" else f["world_points"]
+        pts, cols = _frame_points(scene, 2)
+        assert len(pts) >= (H * W) // 2 and cols.shape == pts.shape
+        assert all(np.isclose(expect.reshape(-1, 3), p, atol=1e-5).all(axis=1).any() for p in pts[:: len(pts) // 20])
+    (tmp_path / "head" / "stats.json").write_text(json.dumps({"points_from": "pointmap"}))
+    with pytest.raises(ValueError, match="unknown points_from 'pointmap'"):
+        load_scene(tmp_path / "head", 10_000)
 
 
 def _free_port() -> int:
