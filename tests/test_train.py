@@ -326,6 +326,11 @@ def test_command_line_loss_weights_reach_the_config(tmp_path, capsys):
     assert cli_main(base + ["--camera-weight", "-1"]) == 2
     assert "camera_weight must be a finite number >= 0" in capsys.readouterr().err
     assert not (tmp_path / "run").exists()  # a refused configuration writes nothing
+    cfg = config_from_args(build_parser().parse_args(base + ["--match-weight", "0.5", "--match-layer", "3",
+                                                             "--match-head", "2"]))
+    assert (cfg.loss.match_weight, cfg.loss.match_layer, cfg.loss.match_head, cfg.data.matches) == (0.5, 3, 2, True)
+    assert cli_main(base + ["--match-weight", "1", "--match-layer", "9"]) == 2
+    assert "match_layer must be in [0, 6)" in capsys.readouterr().err
 
 
 

@@ -23,6 +23,9 @@ import numpy as np
 
 from stac_jax.eval.synthetic.training import HELD_OUT_START, Split, TrainSequence, make_sequence, split_seed
 from stac_jax.io import rotation_to_quaternion
+from stac_jax.train.matching import match_targets
+
+PATCH = 14  # the models' patch size (ModelConfig.patch_size); the match targets are per patch
 
 
 class Batch(NamedTuple):
@@ -34,6 +37,7 @@ class Batch(NamedTuple):
     scale: np.ndarray  # [B] metres per normalised unit
     head_frames: np.ndarray | None = None  # [K] int32, sorted: the frames the depth/point heads are trained on
     # (None: all S). The trunk and the camera head always see and are trained on every frame.
+    matches: np.ndarray | None = None  # [B, S·M, S·M] bool patch correspondences (train/matching.py), when asked
 
 
 SCALE_FROM = ("first", "all")
@@ -49,6 +53,7 @@ class DataConfig:
     scale_from: str = "first"  # normalisation unit: mean point distance of the "first" frame or of "all" frames
     max_step_deg: float = 60.0  # camera steps per frame are 3–max degrees (synthetic.training.random_loop)
     head_frames: int = 0  # K > 0: supervise the DPT heads on K of the S frames (new ones each step); 0: all
+    matches: bool = False  # also give each batch its patch correspondences (the match loss's targets)
 
     def __post_init__(self):
         if self.scale_from not in SCALE_FROM:
@@ -107,8 +112,11 @@ def make_batch(cfg: DataConfig, step: int, split: Split = Split.TRAIN) -> Batch:
                             cfg.max_step_deg)
         depth, pts, extr, scale = normalise(seq, cfg.scale_from)
         pose = extri_intri_to_pose_encoding(extr, seq.intrinsic, (cfg.height, cfg.width))
-        parts.append((seq.images, depth, pts, seq.valid, pose, np.float32(scale)))
-    return Batch(*(np.stack(x) for x in zip(*parts)), head_frames=head_frames(cfg, step))
+        match = match_targets(depth, pts, seq.valid, extr, seq.intrinsic, PATCH) if cfg.matches else None
+        parts.append((seq.images, depth, pts, seq.valid, pose, np.float32(scale), match))
+    arrays = [np.stack(x) for x in zip(*(part[:-1] for part in parts))]
+    matches = np.stack([part[-1] for part in parts]) if cfg.matches else None
+    return Batch(*arrays, head_frames=head_frames(cfg, step), matches=matches)
 
 
 def head_frames(cfg: DataConfig, step: int) -> np.ndarray | None:

@@ -37,6 +37,8 @@ class SequenceOut(NamedTuple):
     world_points_conf: jnp.ndarray  # [B, S, H, W]
     pose_enc: jnp.ndarray  # [B, S, 9]
     pose_iters: jnp.ndarray  # [It, B, S, 9] pre-activation pose after each camera iteration (losses.camera_loss)
+    layers: list | None = None  # aggregator layer outputs [B, S, P, 2C] (return_layers, masked only)
+    agg_k: jnp.ndarray | None = None  # [L, B, S·P, H, D] global keys (return_layers, masked only)
 
 
 def _empty_contexts(cfg: ModelConfig, b: int, s: int, p: int, dtype):
@@ -63,12 +65,13 @@ METHODS = ("masked", "scan")
 
 
 def causal_forward(model: CausalVGGT, params, images, chunk: int = 1, remat: bool = False,
-                   method: str = "masked", head_frames=None) -> SequenceOut:
+                   method: str = "masked", head_frames=None, return_layers: bool = False) -> SequenceOut:
     """images [B, S, H, W, 3] in [0, 1], S a multiple of `chunk` -> predictions for every frame.
 
     Chunk i (frames [i·T, (i+1)·T)) attends to frames < i·T and to its own frames (module docstring).
     `remat` (scan only) recomputes each chunk's activations in the backward pass (less memory, ~1.3x the time).
     `head_frames` (masked only) [K] int: the depth/point heads run on these frames only ([B, K, ...] outputs).
+    `return_layers` (masked only): also return every aggregator layer's output and global keys (the match loss).
     """
     cfg = model.cfg
     b, s, hh, ww, _ = images.shape
@@ -79,15 +82,17 @@ def causal_forward(model: CausalVGGT, params, images, chunk: int = 1, remat: boo
     p = cfg.tokens_per_frame(hh, ww)
     if head_frames is not None and method != "masked":
         raise ValueError("head_frames applies to the masked forward only")
+    if return_layers and method != "masked":
+        raise ValueError("return_layers applies to the masked forward only")
     if method == "masked":
         if remat:
             raise ValueError("remat applies to the scan forward only")
         agg0, cam0 = _empty_contexts(cfg, b, 0, p, model.dtype)  # nothing before the sequence
         is_first = jnp.broadcast_to(jnp.arange(s) == 0, (b, s))
         out = model.apply({"params": params}, images, is_first, agg0, cam0, causal_block=chunk,
-                          head_frames=head_frames)
+                          head_frames=head_frames, return_layers=return_layers)
         return SequenceOut(out.depth, out.depth_conf, out.world_points, out.world_points_conf, out.pose_enc,
-                           out.pose_iters)
+                           out.pose_iters, out.layers, out.agg_k if return_layers else None)
     n = s // chunk
     agg0, cam0 = _empty_contexts(cfg, b, s, p, model.dtype)
     chunks = jnp.moveaxis(images.reshape(b, n, chunk, hh, ww, 3), 1, 0)  # [n, B, T, H, W, 3]
@@ -111,5 +116,5 @@ def causal_forward(model: CausalVGGT, params, images, chunk: int = 1, remat: boo
         x = jnp.moveaxis(x, 0, 1)
         return x.reshape((b, s) + x.shape[3:])
 
-    merged = SequenceOut(*(merge(x) for x in preds))
+    merged = SequenceOut(*(None if x is None else merge(x) for x in preds))
     return merged._replace(pose_iters=jnp.moveaxis(merged.pose_iters, 2, 0))  # [It, B, S, 9]

@@ -40,9 +40,12 @@ class LossConfig:
     focal_weight: float = 0.5
     iteration_decay: float = 0.6  # camera loss weight decay^(It-1-k) of iteration k (0: last iteration only)
     fov_on_raw: bool = True  # FoV loss on the pre-activation value (gradient below the ReLU's zero)
+    match_weight: float = 0.0  # weight of the correspondence loss (train/matching.py); 0: off
+    match_layer: int = 0  # the aggregator layer whose global attention it supervises
+    match_head: int = 0  # and the head
 
     def __post_init__(self):
-        for name in ("camera_weight", "depth_weight", "point_weight", "focal_weight"):
+        for name in ("camera_weight", "depth_weight", "point_weight", "focal_weight", "match_weight"):
             value = getattr(self, name)
             if not (value >= 0.0 and value < float("inf")):
                 raise ValueError(f"loss {name} must be a finite number >= 0, got {value}")
@@ -107,8 +110,9 @@ def camera_loss(pose_iters, gt_pose, cfg: LossConfig) -> dict:
     return {"T": last[0], "R": last[1], "FL": last[2], "camera": total}
 
 
-def total_loss(out, batch, cfg: LossConfig) -> tuple[jnp.ndarray, dict]:
-    """out: SequenceOut; batch: Batch arrays (jnp). -> (objective, named scalars)."""
+def total_loss(out, batch, cfg: LossConfig, match=None) -> tuple[jnp.ndarray, dict]:
+    """out: SequenceOut; batch: Batch arrays (jnp); match: (loss, hit rate) of `matching.match_loss` when
+    `cfg.match_weight` > 0. -> (objective, named scalars)."""
     depth, points, valid = batch.depth, batch.world_points, batch.valid
     if batch.head_frames is not None:  # the heads ran on these K frames only
         depth, points, valid = (jnp.take(x, batch.head_frames, axis=1) for x in (depth, points, valid))
@@ -123,7 +127,11 @@ def total_loss(out, batch, cfg: LossConfig) -> tuple[jnp.ndarray, dict]:
     objective = (cfg.camera_weight * cam["camera"]
                  + cfg.depth_weight * (dep["conf"] + dep["reg"] + dep["grad"])
                  + cfg.point_weight * (pts["conf"] + pts["reg"] + pts["grad"]))
-    parts = {"objective": objective, **{f"depth_{k}": v for k, v in dep.items()},
+    extra = {}
+    if cfg.match_weight > 0:
+        objective = objective + cfg.match_weight * match[0]
+        extra = {"match_ce": match[0], "match_hit": match[1]}
+    parts = {"objective": objective, **extra, **{f"depth_{k}": v for k, v in dep.items()},
              **{f"point_{k}": v for k, v in pts.items()}, **{f"camera_{k}": v for k, v in cam.items()},
              "max_conf": jnp.maximum(jnp.max(out.depth_conf), jnp.max(out.world_points_conf))}  # drift watch
     return objective, parts

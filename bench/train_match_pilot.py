@@ -1,0 +1,107 @@
+"""Does correspondence supervision (`--match-weight`, train/matching.py) stop the camera head's collapse?
+
+    PYTHONPATH=. python bench/train_match_pilot.py --size tiny --res 56 --frames 4 --steps 1500 --weights 0 1
+
+Trains one model per match weight from the same initialisation on the same fresh training sequences (one
+process, one after the other), then scores each on held-out sequences: the camera loss terms of the last
+iteration (translation T, rotation R, FoV) against the best image-blind constants of those sequences
+(train_camera_overfit.const_baseline: frame 0 exact, one median for every later frame), the spread of the
+predicted translation across sequences, and the supervised head's match hit rate (its best earlier key is a true
+correspondence). A model that reads pose scores below the constants. Writes --out (JSON) and prints it.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+
+import jax
+import numpy as np
+
+from stac_jax.attention import AttentionImpl
+from stac_jax.model.vggt import CausalVGGT
+from stac_jax.train.data import DataConfig, make_batch, to_device
+from stac_jax.train.forward import causal_forward
+from stac_jax.train.losses import LossConfig, camera_loss
+from stac_jax.train.loop import TrainConfig, fresh_state, train_step_for
+from stac_jax.train.matching import match_loss
+from stac_jax.train.optim import OptimConfig
+from stac_jax.train.sizes import ModelSize
+from stac_jax.eval.synthetic.training import Split
+from train_camera_overfit import const_baseline  # bench/ is on sys.path when this script runs
+
+
+def evaluate(cfg: TrainConfig, params, batches) -> dict:
+    """Held-out camera terms, prediction spread and match hit rate of `params`."""
+    model = CausalVGGT(cfg.model, np.float32, attention=AttentionImpl.XLA_DENSE)
+    patch = cfg.model.patch_size
+    grid = (cfg.data.height // patch, cfg.data.width // patch)
+    layer, head = cfg.loss.match_layer, cfg.loss.match_head
+
+    @jax.jit
+    def run(params, batch):
+        out = causal_forward(model, params, batch.images, cfg.chunk, return_layers=True)
+        cam = camera_loss(out.pose_iters, batch.pose_enc, cfg.loss)
+        ce, hit = match_loss(params, cfg.model, layer, head, out.layers[layer], out.agg_k[layer], batch.matches, grid)
+        return cam["T"], cam["R"], cam["FL"], ce, hit, out.pose_enc
+
+    rows, poses = [], []
+    for batch in batches:
+        t, r, f, ce, hit, pose = run(params, batch)
+        rows.append([float(t), float(r), float(f), float(ce), float(hit)])
+        poses.append(np.asarray(pose[0]))
+    mean = np.mean(rows, axis=0)
+    poses = np.stack(poses)  # [N, S, 9]
+    return {"T": mean[0], "R": mean[1], "FL": mean[2], "match_ce": mean[3], "match_hit": mean[4],
+            "pred_T_std_across_sequences": float(np.mean(np.std(poses[:, 1:, :3], axis=0)))}
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--size", default="tiny")
+    ap.add_argument("--res", type=int, default=56)
+    ap.add_argument("--frames", type=int, default=4)
+    ap.add_argument("--steps", type=int, default=1500)
+    ap.add_argument("--lr", type=float, default=1e-3)
+    ap.add_argument("--max-step-deg", type=float, default=15.0)
+    ap.add_argument("--weights", type=float, nargs="+", default=[0.0, 1.0])
+    ap.add_argument("--layer", type=int, default=0)
+    ap.add_argument("--heldout", type=int, default=48)
+    ap.add_argument("--out", default="bench/out/train_match_pilot.json")
+    args = ap.parse_args()
+    data = DataConfig(frames=args.frames, height=args.res, width=args.res, max_step_deg=args.max_step_deg,
+                      matches=True)
+    heldout = [to_device(make_batch(data, i, Split.HELD_OUT)) for i in range(args.heldout)]
+    base = const_baseline(np.stack([np.asarray(b.pose_enc[0]) for b in heldout]))
+    result = {"args": vars(args), "constant_baseline_heldout": base,
+              "target_T_std_across_sequences": float(np.mean(np.std(np.stack(
+                  [np.asarray(b.pose_enc[0, 1:, :3]) for b in heldout]), axis=0))), "runs": []}
+    print("held-out constants", base, flush=True)
+    for weight in args.weights:
+        cfg = TrainConfig(size=ModelSize(args.size), data=data, steps=args.steps,
+                          loss=LossConfig(match_weight=weight, match_layer=args.layer),
+                          optim=OptimConfig(lr=args.lr, warmup_steps=50))
+        _, step = train_step_for(cfg)
+        params, opt = fresh_state(cfg)
+        start, log = time.perf_counter(), []
+        for i in range(args.steps):
+            params, opt, m = step(params, opt, to_device(make_batch(data, i)))
+            log.append({k: float(m[k]) for k in ("camera_T", "camera_R", "depth_reg")} |
+                       ({"match_hit": float(m["match_hit"])} if weight > 0 else {}))
+            if (i + 1) % 250 == 0:
+                tail = {k: round(float(np.median([r[k] for r in log[-250:]])), 4) for k in log[-1]}
+                print(f"weight {weight} step {i + 1} {tail} {time.perf_counter() - start:.0f} s", flush=True)
+        run = {"match_weight": weight, "train_seconds": time.perf_counter() - start,
+               "train_last250": {k: float(np.median([r[k] for r in log[-250:]])) for k in log[-1]},
+               "heldout": evaluate(cfg, params, heldout)}
+        print(json.dumps(run), flush=True)
+        result["runs"].append(run)
+    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+    with open(args.out, "w") as f:
+        json.dump(result, f, indent=1)
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

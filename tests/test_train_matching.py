@@ -1,0 +1,113 @@
+"""The correspondence loss (train/matching.py): its targets against a per-pixel projection loop, its recomputed
+keys against the model's own, its value against a plain softmax, and a training step that uses it."""
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from stac_jax.attention import AttentionImpl
+from stac_jax.model.aggregator import patch_positions
+from stac_jax.model.vggt import CausalVGGT
+from stac_jax.train.data import DataConfig, make_batch, normalise, to_device
+from stac_jax.train.forward import causal_forward
+from stac_jax.train.loop import TrainConfig, fresh_state, init_params, train_step_for
+from stac_jax.train.losses import LossConfig
+from stac_jax.train.matching import global_projections, match_loss, match_targets, patch_index
+from stac_jax.train.sizes import ModelSize, model_config
+from stac_jax.eval.synthetic.training import make_sequence
+
+S, RES, PATCH = 3, 56, 14
+DATA = DataConfig(frames=S, height=RES, width=RES, max_step_deg=15.0, matches=True)
+MICRO = model_config(ModelSize.MICRO, img_size=RES)
+
+
+def _plain_targets(depth, points, valid, ext, k) -> np.ndarray:
+    """One query patch and one earlier frame at a time: project the centre point, look it up, compare depths."""
+    g = RES // PATCH
+    out = np.zeros((S * g * g, S * g * g), bool)
+    for i in range(S):
+        for m in range(g * g):
+            y, x = (m // g) * PATCH + PATCH // 2, (m % g) * PATCH + PATCH // 2
+            if not valid[i, y, x]:
+                continue
+            for j in range(i):
+                cam = ext[j, :, :3].astype(np.float64) @ points[i, y, x] + ext[j, :, 3]
+                if cam[2] <= 1e-6:
+                    continue
+                u = k[j, 0, 0] * cam[0] / cam[2] + k[j, 0, 2]
+                v = k[j, 1, 1] * cam[1] / cam[2] + k[j, 1, 2]
+                if not (0 <= u < RES and 0 <= v < RES):
+                    continue
+                ui, vi = int(u), int(v)
+                if valid[j, vi, ui] and abs(cam[2] - depth[j, vi, ui]) <= 0.05 * depth[j, vi, ui]:
+                    out[i * g * g + m, j * g * g + (vi // PATCH) * g + ui // PATCH] = True
+    return out
+
+
+def test_match_targets_equal_a_plain_projection_loop_and_respect_time():
+    seq = make_sequence(17, S, RES, RES, 15.0)
+    depth, points, ext, _ = normalise(seq)
+    got = match_targets(depth, points, seq.valid, ext, seq.intrinsic, PATCH)
+    np.testing.assert_array_equal(got, _plain_targets(depth, points, seq.valid, ext, seq.intrinsic))
+    assert got.sum() > 10  # small steps: most patches are seen again
+    frame = np.repeat(np.arange(S), (RES // PATCH) ** 2)
+    assert not got[frame[:, None] <= frame[None, :]].any()  # only earlier frames are targets
+    assert np.array_equal(make_batch(DATA, 0).matches.shape, (1, S * 16, S * 16))
+    assert make_batch(dataclasses.replace(DATA, matches=False), 0).matches is None
+
+
+def test_recomputed_keys_equal_the_models_and_the_loss_is_a_plain_softmax_cross_entropy():
+    params = init_params(MICRO, 3)
+    batch = to_device(make_batch(DATA, 1))
+    out = causal_forward(CausalVGGT(MICRO, attention=AttentionImpl.XLA_DENSE), params, batch.images, 1,
+                         return_layers=True)
+    p = out.layers[0].shape[2]
+    pos = jnp.tile(patch_positions(RES // PATCH, RES // PATCH, MICRO.patch_start_idx), (S, 1))
+    for layer in range(MICRO.depth):
+        tokens = out.layers[layer][..., : MICRO.embed_dim].reshape(1, S * p, -1)
+        q, k = global_projections(params, MICRO, layer, tokens, pos)
+        np.testing.assert_allclose(k, out.agg_k[layer], atol=1e-5)
+    layer, head = 1, 1
+    q, _ = global_projections(params, MICRO, layer, out.layers[layer][..., : MICRO.embed_dim].reshape(1, S * p, -1),
+                              pos)
+    idx = patch_index(MICRO, S, p)
+    qh, kh, t = np.asarray(q[0, idx, head]), np.asarray(out.agg_k[layer][0, idx, head]), np.asarray(batch.matches[0])
+    m = len(idx) // S
+    losses, hits = [], []
+    for a in range(len(idx)):
+        if not t[a].any():
+            continue
+        keys = np.arange((a // m) * m)  # the earlier frames' patches
+        logits = kh[keys] @ qh[a] / np.sqrt(qh.shape[-1])
+        prob = np.exp(logits - logits.max()) / np.exp(logits - logits.max()).sum()
+        losses.append(-np.log(prob[t[a, keys]].sum()))
+        hits.append(t[a, keys[np.argmax(logits)]])
+    ce, hit = match_loss(params, MICRO, layer, head, out.layers[layer], out.agg_k[layer], batch.matches,
+                         (RES // PATCH, RES // PATCH))
+    assert float(ce) == pytest.approx(np.mean(losses), rel=1e-4)
+    assert float(hit) == pytest.approx(np.mean(hits))
+
+
+def test_a_step_with_the_match_loss_lowers_it_and_bad_settings_are_refused():
+    cfg = TrainConfig(size=ModelSize.MICRO, data=DATA, steps=10,
+                      loss=LossConfig(match_weight=1.0, match_layer=1, camera_weight=0.0, depth_weight=0.0,
+                                      point_weight=0.0))
+    _, step = train_step_for(cfg)
+    params, opt = fresh_state(cfg)
+    batch = to_device(make_batch(DATA, 2))
+    history = []
+    for _ in range(6):
+        params, opt, metrics = step(params, opt, batch)
+        history.append(float(metrics["match_ce"]))
+    assert history[-1] < history[0] - 0.05, history
+    with pytest.raises(ValueError, match="needs data.matches=True"):
+        TrainConfig(size=ModelSize.MICRO, data=dataclasses.replace(DATA, matches=False),
+                    loss=LossConfig(match_weight=1.0))
+    with pytest.raises(ValueError, match=r"match_layer must be in \[0, 2\)"):
+        TrainConfig(size=ModelSize.MICRO, data=DATA, loss=LossConfig(match_weight=1.0, match_layer=2))
+    with pytest.raises(ValueError, match="match_weight must be a finite number"):
+        LossConfig(match_weight=-1.0)
