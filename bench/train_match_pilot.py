@@ -7,7 +7,10 @@ process, one after the other), then scores each on held-out sequences: the camer
 iteration (translation T, rotation R, FoV) against the best image-blind constants of those sequences
 (train_camera_overfit.const_baseline: frame 0 exact, one median for every later frame), the spread of the
 predicted translation across sequences, and the supervised head's match hit rate (its best earlier key is a true
-correspondence). A model that reads pose scores below the constants. Writes --out (JSON) and prints it.
+correspondence). A model that reads pose scores below the constants. The flow probes ask whether the features
+hold what a pose is read from: a ridge probe (fit on half the held-out patches, R² on the other half) from a
+patch token's features, after the supervised layer and after the last layer, to its true flow to the previous
+frame (in patches). Writes --out (JSON) and prints it; `--save DIR` keeps each run's params as a checkpoint.
 """
 from __future__ import annotations
 
@@ -32,6 +35,30 @@ from stac_jax.eval.synthetic.training import Split
 from train_camera_overfit import const_baseline  # bench/ is on sys.path when this script runs
 
 
+def flow_probe(features, flows) -> float:
+    """Held-out R² of a ridge probe from patch features [N, C] to their true flow [N, 2] (first half fits)."""
+    half = len(features) // 2
+    x = np.concatenate([features, np.ones((len(features), 1))], axis=1)
+    w = np.linalg.solve(x[:half].T @ x[:half] + 1e-2 * np.eye(x.shape[1]), x[:half].T @ flows[:half])
+    resid = flows[half:] - x[half:] @ w
+    return float(1.0 - np.sum(resid ** 2) / np.sum((flows[half:] - flows[half:].mean(axis=0)) ** 2))
+
+
+def true_flows(matches, frames: int, grid: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """matches [S·M, S·M] -> (query patch indices with a match in the previous frame, their flow [n, 2] in
+    patches: where the point is in the previous frame minus where it is now)."""
+    m = grid[0] * grid[1]
+    rows, flows = [], []
+    for a in range(m, frames * m):
+        prev = (a // m - 1) * m
+        hits = np.flatnonzero(matches[a, prev:prev + m])
+        if len(hits):
+            here, there = a % m, hits[0]
+            rows.append(a)
+            flows.append([there // grid[1] - here // grid[1], there % grid[1] - here % grid[1]])
+    return np.array(rows, int), np.array(flows, np.float64).reshape(-1, 2)
+
+
 def evaluate(cfg: TrainConfig, params, batches) -> dict:
     """Held-out camera terms, prediction spread and match hit rate of `params`."""
     model = CausalVGGT(cfg.model, np.float32, attention=AttentionImpl.XLA_DENSE)
@@ -44,17 +71,25 @@ def evaluate(cfg: TrainConfig, params, batches) -> dict:
         out = causal_forward(model, params, batch.images, cfg.chunk, return_layers=True)
         cam = camera_loss(out.pose_iters, batch.pose_enc, cfg.loss)
         ce, hit = match_loss(params, cfg.model, layer, head, out.layers[layer], out.agg_k[layer], batch.matches, grid)
-        return cam["T"], cam["R"], cam["FL"], ce, hit, out.pose_enc
+        return cam["T"], cam["R"], cam["FL"], ce, hit, out.pose_enc, out.layers[layer], out.layers[-1]
 
-    rows, poses = [], []
+    rows, poses, probe = [], [], {"match_layer": ([], []), "last_layer": ([], [])}
     for batch in batches:
-        t, r, f, ce, hit, pose = run(params, batch)
+        t, r, f, ce, hit, pose, here, last = run(params, batch)
         rows.append([float(t), float(r), float(f), float(ce), float(hit)])
         poses.append(np.asarray(pose[0]))
+        which, flow = true_flows(np.asarray(batch.matches[0]), cfg.data.frames, grid)
+        m = grid[0] * grid[1]
+        for name, tokens in (("match_layer", here), ("last_layer", last)):
+            tok = np.asarray(tokens[0])[:, cfg.model.patch_start_idx:].reshape(cfg.data.frames * m, -1)
+            probe[name][0].append(tok[which])
+            probe[name][1].append(flow)
     mean = np.mean(rows, axis=0)
     poses = np.stack(poses)  # [N, S, 9]
     return {"T": mean[0], "R": mean[1], "FL": mean[2], "match_ce": mean[3], "match_hit": mean[4],
-            "pred_T_std_across_sequences": float(np.mean(np.std(poses[:, 1:, :3], axis=0)))}
+            "pred_T_std_across_sequences": float(np.mean(np.std(poses[:, 1:, :3], axis=0))),
+            **{f"flow_probe_r2_{name}": flow_probe(np.concatenate(x), np.concatenate(y))
+               for name, (x, y) in probe.items()}}
 
 
 def main():
@@ -67,8 +102,12 @@ def main():
     ap.add_argument("--max-step-deg", type=float, default=15.0)
     ap.add_argument("--weights", type=float, nargs="+", default=[0.0, 1.0])
     ap.add_argument("--layer", type=int, default=0)
+    ap.add_argument("--focal-weight", type=float, default=LossConfig.focal_weight)
+    ap.add_argument("--camera-weight", type=float, default=LossConfig.camera_weight)
+    ap.add_argument("--pos-embed-std", type=float, default=0.02)
     ap.add_argument("--heldout", type=int, default=48)
     ap.add_argument("--out", default="bench/out/train_match_pilot.json")
+    ap.add_argument("--save", default=None, metavar="DIR", help="also save each run's params as DIR/weight-W")
     args = ap.parse_args()
     data = DataConfig(frames=args.frames, height=args.res, width=args.res, max_step_deg=args.max_step_deg,
                       matches=True)
@@ -80,8 +119,9 @@ def main():
     print("held-out constants", base, flush=True)
     for weight in args.weights:
         cfg = TrainConfig(size=ModelSize(args.size), data=data, steps=args.steps,
-                          loss=LossConfig(match_weight=weight, match_layer=args.layer),
-                          optim=OptimConfig(lr=args.lr, warmup_steps=50))
+                          loss=LossConfig(match_weight=weight, match_layer=args.layer,
+                                          focal_weight=args.focal_weight, camera_weight=args.camera_weight),
+                          optim=OptimConfig(lr=args.lr, warmup_steps=50), pos_embed_std=args.pos_embed_std)
         _, step = train_step_for(cfg)
         params, opt = fresh_state(cfg)
         start, log = time.perf_counter(), []
@@ -96,6 +136,11 @@ def main():
                "train_last250": {k: float(np.median([r[k] for r in log[-250:]])) for k in log[-1]},
                "heldout": evaluate(cfg, params, heldout)}
         print(json.dumps(run), flush=True)
+        if args.save:
+            from stac_jax.checkpoint import save
+            from stac_jax.config import ModelKind
+
+            save(os.path.join(args.save, f"weight-{weight:g}"), params, cfg.model, ModelKind.STREAM3R, overwrite=True)
         result["runs"].append(run)
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     with open(args.out, "w") as f:

@@ -329,6 +329,7 @@ def test_command_line_loss_weights_reach_the_config(tmp_path, capsys):
     cfg = config_from_args(build_parser().parse_args(base + ["--match-weight", "0.5", "--match-layer", "3",
                                                              "--match-head", "2"]))
     assert (cfg.loss.match_weight, cfg.loss.match_layer, cfg.loss.match_head, cfg.data.matches) == (0.5, 3, 2, True)
+    assert config_from_args(build_parser().parse_args(base + ["--pos-embed-std", "0.7"])).pos_embed_std == 0.7
     assert cli_main(base + ["--match-weight", "1", "--match-layer", "9"]) == 2
     assert "match_layer must be in [0, 6)" in capsys.readouterr().err
 
@@ -375,3 +376,19 @@ def test_heads_on_a_subset_of_frames_equal_the_full_forward_there():
     with pytest.raises(ValueError, match="masked forward only"):  # refused when configured, not at the first step
         config_from_args(build_parser().parse_args(["--out", "x", "--steps", "1", "--head-frames", "3",
                                                     "--forward", "scan"]))
+
+
+def test_pos_embed_std_scales_only_the_encoder_position_table():
+    default, wide = init_params(MICRO, 0), init_params(MICRO, 0, pos_embed_std=1.0)
+    table = lambda p: np.asarray(p["aggregator"]["patch_embed"]["pos_embed"])  # noqa: E731
+    assert np.std(table(default)) == pytest.approx(0.02, rel=0.1)
+    assert np.std(table(wide)) == pytest.approx(1.0, rel=0.1)
+    np.testing.assert_allclose(table(wide), table(default) * 50.0, rtol=1e-5)  # the same draws, scaled
+    flat = lambda p: jax.tree_util.tree_leaves_with_path(p)  # noqa: E731
+    for (path, a), (_, b) in zip(flat(default), flat(wide)):
+        if "pos_embed" not in jax.tree_util.keystr(path):
+            np.testing.assert_array_equal(a, b)
+    cfg = dataclasses.replace(CFG, pos_embed_std=1.0)
+    np.testing.assert_array_equal(table(fresh_state(cfg)[0]), table(wide))
+    with pytest.raises(ValueError, match="pos_embed_std must be a positive finite number, got 0.0"):
+        dataclasses.replace(CFG, pos_embed_std=0.0)

@@ -52,6 +52,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scale-from", default="first", choices=list(SCALE_FROM),
                    help="normalisation unit: mean point distance of the first frame (causal) or of all frames (VGGT)")
     p.add_argument("--init-seed", type=int, default=0)
+    p.add_argument("--pos-embed-std", type=float, default=0.02,
+                   help="std of the fresh encoder position table (DINOv2's 0.02; docs/TRAINING.md, session 13)")
     p.add_argument("--init-from", default=None, metavar="CHECKPOINT",
                    help="start from this stac_jax checkpoint's params (fine-tuning; fresh optimiser state)")
     p.add_argument("--checkpoint-every", type=int, default=50)
@@ -73,7 +75,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
                                        match_weight=args.match_weight, match_layer=args.match_layer,
                                        match_head=args.match_head),
                        steps=args.steps, chunk=args.chunk, dtype=args.dtype, remat=args.remat, forward=args.forward,
-                       init_seed=args.init_seed, init_from=args.init_from, checkpoint_every=args.checkpoint_every)
+                       init_seed=args.init_seed, init_from=args.init_from, pos_embed_std=args.pos_embed_std, checkpoint_every=args.checkpoint_every)
 
 
 def main(argv=None) -> int:

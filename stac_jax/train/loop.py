@@ -53,6 +53,7 @@ class TrainConfig:
     forward: str = "masked"  # the causal forward's method (train/forward.py): "masked" one pass, or "scan"
     init_seed: int = 0
     init_from: str | None = None  # a stac_jax checkpoint whose params start the run (fine-tuning); None: init_seed
+    pos_embed_std: float = 0.02  # std of the fresh encoder position table (DINOv2's 0.02; larger: readable position)
     checkpoint_every: int = 50
     keep: int = 2
 
@@ -60,6 +61,8 @@ class TrainConfig:
         object.__setattr__(self, "size", as_enum(ModelSize, self.size))
         if self.dtype not in DTYPES:
             raise ValueError(f"dtype must be one of {sorted(DTYPES)}, got {self.dtype!r}")
+        if not 0.0 < self.pos_embed_std < float("inf"):
+            raise ValueError(f"pos_embed_std must be a positive finite number, got {self.pos_embed_std}")
         if self.steps < 1 or self.checkpoint_every < 1 or self.keep < 1:
             raise ValueError("steps, checkpoint_every and keep must be >= 1")
         if self.forward not in METHODS:
@@ -98,13 +101,15 @@ _TOKEN_STD = {"pos_embed": 0.02, "cls_token": 1e-6, "register_tokens": 1e-6, "ca
               "register_token": 1e-6, "mask_token": 0.0, "empty_pose_tokens": 0.0}
 
 
-def init_params(cfg: ModelConfig, seed: int):
+def init_params(cfg: ModelConfig, seed: int, pos_embed_std: float = _TOKEN_STD["pos_embed"]):
     """Freshly initialised params (a Flax param tree), drawn in numpy from the tree's shapes.
 
     Flax's own `init` compiles the whole forward (~1 min on 2 CPU cores even for the micro model); the rules
     here are the modules' defaults: Dense/Conv kernels LeCun normal (std 1/sqrt(fan_in)), biases 0, LayerNorm
-    scales 1, LayerScale gammas 0.01, learned tokens normal(std in `_TOKEN_STD`). Deterministic in `seed`.
+    scales 1, LayerScale gammas 0.01, learned tokens normal(std in `_TOKEN_STD`; the encoder's position table's
+    `pos_embed_std`, DINOv2's 0.02 by default). Deterministic in `seed`.
     """
+    stds = {**_TOKEN_STD, "pos_embed": pos_embed_std}
     rng = np.random.default_rng([seed, 0x1417])
 
     def leaf(path, x):
@@ -118,8 +123,8 @@ def init_params(cfg: ModelConfig, seed: int):
             return np.ones(x.shape, np.float32)
         if name == "gamma":
             return np.full(x.shape, 0.01, np.float32)
-        if name in _TOKEN_STD:
-            return (rng.normal(0.0, 1.0, x.shape) * _TOKEN_STD[name]).astype(np.float32)
+        if name in stds:
+            return (rng.normal(0.0, 1.0, x.shape) * stds[name]).astype(np.float32)
         raise ValueError(f"no initialisation rule for param {jax.tree_util.keystr(path)}")
 
     shapes = ckpt.param_shapes(cfg)  # the per-layer layout, so fan-ins are per layer and draws match it
@@ -142,7 +147,8 @@ def fresh_state(cfg: TrainConfig):
     """(params, optimiser state) at step 0, committed to the default device like restored ones, so fresh and
     resumed runs share one compiled step (uncommitted arrays would compile it a second time)."""
     optimizer, _ = train_step_for(cfg)
-    params = init_params(cfg.model, cfg.init_seed) if cfg.init_from is None else _params_from(cfg)
+    params = (init_params(cfg.model, cfg.init_seed, cfg.pos_embed_std) if cfg.init_from is None
+              else _params_from(cfg))
     return jax.device_put((params, optimizer.init(params)), jax.devices()[0])
 
 
