@@ -44,21 +44,6 @@ def flow_probe(features, flows) -> float:
     return float(1.0 - np.sum(resid ** 2) / np.sum((flows[half:] - flows[half:].mean(axis=0)) ** 2))
 
 
-def true_flows(matches, frames: int, grid: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-    """matches [S·M, S·M] -> (query patch indices with a match in the previous frame, their flow [n, 2] in
-    patches: where the point is in the previous frame minus where it is now)."""
-    m = grid[0] * grid[1]
-    rows, flows = [], []
-    for a in range(m, frames * m):
-        prev = (a // m - 1) * m
-        hits = np.flatnonzero(matches[a, prev:prev + m])
-        if len(hits):
-            here, there = a % m, hits[0]
-            rows.append(a)
-            flows.append([there // grid[1] - here // grid[1], there % grid[1] - here % grid[1]])
-    return np.array(rows, int), np.array(flows, np.float64).reshape(-1, 2)
-
-
 def evaluate(cfg: TrainConfig, params, batches) -> dict:
     """Held-out camera terms, prediction spread and match hit rate of `params`."""
     model = CausalVGGT(cfg.model, np.float32, attention=AttentionImpl.XLA_DENSE)
@@ -78,7 +63,8 @@ def evaluate(cfg: TrainConfig, params, batches) -> dict:
         t, r, f, ce, hit, pose, here, last = run(params, batch)
         rows.append([float(t), float(r), float(f), float(ce), float(hit)])
         poses.append(np.asarray(pose[0]))
-        which, flow = true_flows(np.asarray(batch.matches[0]), cfg.data.frames, grid)
+        flow, has = np.asarray(batch.flow[0]), np.asarray(batch.flow_valid[0])
+        which, flow = np.flatnonzero(has), flow[has]
         m = grid[0] * grid[1]
         for name, tokens in (("match_layer", here), ("last_layer", last)):
             tok = np.asarray(tokens[0])[:, cfg.model.patch_start_idx:].reshape(cfg.data.frames * m, -1)
@@ -105,6 +91,7 @@ def main():
     ap.add_argument("--focal-weight", type=float, default=LossConfig.focal_weight)
     ap.add_argument("--camera-weight", type=float, default=LossConfig.camera_weight)
     ap.add_argument("--pos-embed-std", type=float, default=0.02)
+    ap.add_argument("--flow-weight", type=float, default=0.0, help="also the flow loss (train/matching.flow_loss)")
     ap.add_argument("--heldout", type=int, default=48)
     ap.add_argument("--out", default="bench/out/train_match_pilot.json")
     ap.add_argument("--save", default=None, metavar="DIR", help="also save each run's params as DIR/weight-W")
@@ -119,7 +106,7 @@ def main():
     print("held-out constants", base, flush=True)
     for weight in args.weights:
         cfg = TrainConfig(size=ModelSize(args.size), data=data, steps=args.steps,
-                          loss=LossConfig(match_weight=weight, match_layer=args.layer,
+                          loss=LossConfig(match_weight=weight, match_layer=args.layer, flow_weight=args.flow_weight,
                                           focal_weight=args.focal_weight, camera_weight=args.camera_weight),
                           optim=OptimConfig(lr=args.lr, warmup_steps=50), pos_embed_std=args.pos_embed_std)
         _, step = train_step_for(cfg)
@@ -128,7 +115,8 @@ def main():
         for i in range(args.steps):
             params, opt, m = step(params, opt, to_device(make_batch(data, i)))
             log.append({k: float(m[k]) for k in ("camera_T", "camera_R", "depth_reg")} |
-                       ({"match_hit": float(m["match_hit"])} if weight > 0 else {}))
+                       ({"match_hit": float(m["match_hit"]), "flow_mse": float(m["flow_mse"])}
+                        if weight > 0 or args.flow_weight > 0 else {}))
             if (i + 1) % 250 == 0:
                 tail = {k: round(float(np.median([r[k] for r in log[-250:]])), 4) for k in log[-1]}
                 print(f"weight {weight} step {i + 1} {tail} {time.perf_counter() - start:.0f} s", flush=True)

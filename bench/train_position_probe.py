@@ -4,7 +4,7 @@
 
 For each checkpoint and layer, on held-out sequences (max camera step 30°): the R² of a linear (ridge) probe from a
 patch token's features to its own grid position (row, column), and to its true flow to the previous frame (in
-patches, train_match_pilot.true_flows), fit on the first half of the sequences and scored on the second. A pose is
+patches, train/matching.flow_targets), fit on the first half of the sequences and scored on the second. A pose is
 read from where matched points are; with R² ≈ 0 for the own position, the attention's output (the matched
 tokens' values) cannot say where the match is. Writes --out (JSON) and prints a line per layer.
 """
@@ -23,7 +23,7 @@ from stac_jax.eval.synthetic.training import Split
 from stac_jax.model.vggt import CausalVGGT
 from stac_jax.train.data import DataConfig, make_batch, to_device
 from stac_jax.train.forward import causal_forward
-from train_match_pilot import flow_probe, true_flows  # bench/ is on sys.path when this script runs
+from train_match_pilot import flow_probe  # bench/ is on sys.path when this script runs
 
 
 def probe(checkpoint, data: DataConfig, sequences: int) -> list[dict]:
@@ -39,7 +39,8 @@ def probe(checkpoint, data: DataConfig, sequences: int) -> list[dict]:
     for i in range(sequences):
         batch = to_device(make_batch(data, i, Split.HELD_OUT))
         layers = layers_of(params, batch.images)
-        which, flow = true_flows(np.asarray(batch.matches[0]), data.frames, grid)
+        flow, has = np.asarray(batch.flow[0]), np.asarray(batch.flow_valid[0])
+        which, flow = np.flatnonzero(has), flow[has]
         positions.append(np.tile(own, (data.frames, 1)).astype(np.float64))
         flows.append(flow)
         for layer in range(cfg.depth):

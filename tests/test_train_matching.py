@@ -16,7 +16,7 @@ from stac_jax.train.data import DataConfig, make_batch, normalise, to_device
 from stac_jax.train.forward import causal_forward
 from stac_jax.train.loop import TrainConfig, fresh_state, init_params, train_step_for
 from stac_jax.train.losses import LossConfig
-from stac_jax.train.matching import global_projections, match_loss, match_targets, patch_index
+from stac_jax.train.matching import flow_loss, global_projections, match_loss, match_targets, patch_index
 from stac_jax.train.sizes import ModelSize, model_config
 from stac_jax.eval.synthetic.training import make_sequence
 
@@ -104,10 +104,32 @@ def test_a_step_with_the_match_loss_lowers_it_and_bad_settings_are_refused():
         params, opt, metrics = step(params, opt, batch)
         history.append(float(metrics["match_ce"]))
     assert history[-1] < history[0] - 0.05, history
-    with pytest.raises(ValueError, match="needs data.matches=True"):
+    with pytest.raises(ValueError, match="need data.matches=True"):
         TrainConfig(size=ModelSize.MICRO, data=dataclasses.replace(DATA, matches=False),
                     loss=LossConfig(match_weight=1.0))
     with pytest.raises(ValueError, match=r"match_layer must be in \[0, 2\)"):
         TrainConfig(size=ModelSize.MICRO, data=DATA, loss=LossConfig(match_weight=1.0, match_layer=2))
     with pytest.raises(ValueError, match="match_weight must be a finite number"):
         LossConfig(match_weight=-1.0)
+
+
+def test_flow_targets_and_flow_loss_against_plain_loops():
+    batch = make_batch(DATA, 4)
+    g = RES // PATCH
+    matches, flow, has = batch.matches[0], batch.flow[0], batch.flow_valid[0]
+    for a in range(S * g * g):
+        i, here = divmod(a, g * g)
+        prev = [b for b in range(g * g) if i > 0 and matches[a, (i - 1) * g * g + b]]
+        assert has[a] == bool(prev)
+        if prev:
+            assert tuple(flow[a]) == (prev[0] // g - here // g, prev[0] % g - here % g)
+        else:
+            assert tuple(flow[a]) == (0, 0)
+    assert has.sum() > 5 and not has[: g * g].any()  # frame 0 has no previous frame
+    rng = np.random.default_rng(0)
+    p = MICRO.patch_start_idx + g * g
+    tokens = rng.standard_normal((1, S, p, 2 * MICRO.embed_dim)).astype(np.float32)
+    got = tokens[0, :, MICRO.patch_start_idx:, MICRO.embed_dim:MICRO.embed_dim + 2].reshape(-1, 2)
+    expect = np.mean(np.sum((got - flow) ** 2, axis=-1)[has])
+    assert float(flow_loss(jnp.asarray(tokens), jnp.asarray(batch.flow), jnp.asarray(batch.flow_valid), MICRO)) \
+        == pytest.approx(expect, rel=1e-5)

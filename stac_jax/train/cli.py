@@ -44,6 +44,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="weight of the FoV term inside the camera loss (translation and rotation: 1)")
     p.add_argument("--match-weight", type=float, default=0.0,
                    help="weight of the correspondence loss on one global-attention head (train/matching.py); 0: off")
+    p.add_argument("--flow-weight", type=float, default=0.0,
+                   help="weight of the flow loss: two channels of that layer's output = each patch's true flow")
     p.add_argument("--match-layer", type=int, default=0, help="the aggregator layer the match loss supervises")
     p.add_argument("--match-head", type=int, default=0, help="the head of that layer")
     p.add_argument("--data-seed", type=int, default=0)
@@ -69,10 +71,11 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
                        data=DataConfig(batch=args.batch, frames=args.frames, height=args.height, width=args.width,
                                        seed=args.data_seed, scale_from=args.scale_from,
                                        max_step_deg=args.max_step_deg, head_frames=args.head_frames,
-                                       matches=args.match_weight > 0),
+                                       matches=args.match_weight > 0 or args.flow_weight > 0),
                        optim=OptimConfig(lr=args.lr, warmup_steps=args.warmup),
                        loss=LossConfig(camera_weight=args.camera_weight, focal_weight=args.focal_weight,
                                        match_weight=args.match_weight, match_layer=args.match_layer,
+                                       flow_weight=args.flow_weight,
                                        match_head=args.match_head),
                        steps=args.steps, chunk=args.chunk, dtype=args.dtype, remat=args.remat, forward=args.forward,
                        init_seed=args.init_seed, init_from=args.init_from, pos_embed_std=args.pos_embed_std, checkpoint_every=args.checkpoint_every)

@@ -23,7 +23,7 @@ import numpy as np
 
 from stac_jax.eval.synthetic.training import HELD_OUT_START, Split, TrainSequence, make_sequence, split_seed
 from stac_jax.io import rotation_to_quaternion
-from stac_jax.train.matching import match_targets
+from stac_jax.train.matching import flow_targets, match_targets
 
 PATCH = 14  # the models' patch size (ModelConfig.patch_size); the match targets are per patch
 
@@ -38,6 +38,8 @@ class Batch(NamedTuple):
     head_frames: np.ndarray | None = None  # [K] int32, sorted: the frames the depth/point heads are trained on
     # (None: all S). The trunk and the camera head always see and are trained on every frame.
     matches: np.ndarray | None = None  # [B, S·M, S·M] bool patch correspondences (train/matching.py), when asked
+    flow: np.ndarray | None = None  # [B, S·M, 2] each patch's flow to the previous frame, in patches (with matches)
+    flow_valid: np.ndarray | None = None  # [B, S·M] bool: the patch has a match in the previous frame
 
 
 SCALE_FROM = ("first", "all")
@@ -115,8 +117,12 @@ def make_batch(cfg: DataConfig, step: int, split: Split = Split.TRAIN) -> Batch:
         match = match_targets(depth, pts, seq.valid, extr, seq.intrinsic, PATCH) if cfg.matches else None
         parts.append((seq.images, depth, pts, seq.valid, pose, np.float32(scale), match))
     arrays = [np.stack(x) for x in zip(*(part[:-1] for part in parts))]
-    matches = np.stack([part[-1] for part in parts]) if cfg.matches else None
-    return Batch(*arrays, head_frames=head_frames(cfg, step), matches=matches)
+    if not cfg.matches:
+        return Batch(*arrays, head_frames=head_frames(cfg, step))
+    matches = np.stack([part[-1] for part in parts])
+    grid = (cfg.height // PATCH, cfg.width // PATCH)
+    flow, has = (np.stack(x) for x in zip(*(flow_targets(m, cfg.frames, grid) for m in matches)))
+    return Batch(*arrays, head_frames=head_frames(cfg, step), matches=matches, flow=flow, flow_valid=has)
 
 
 def head_frames(cfg: DataConfig, step: int) -> np.ndarray | None:

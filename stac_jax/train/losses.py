@@ -43,9 +43,10 @@ class LossConfig:
     match_weight: float = 0.0  # weight of the correspondence loss (train/matching.py); 0: off
     match_layer: int = 0  # the aggregator layer whose global attention it supervises
     match_head: int = 0  # and the head
+    flow_weight: float = 0.0  # weight of the flow loss on that layer's output (train/matching.flow_loss); 0: off
 
     def __post_init__(self):
-        for name in ("camera_weight", "depth_weight", "point_weight", "focal_weight", "match_weight"):
+        for name in ("camera_weight", "depth_weight", "point_weight", "focal_weight", "match_weight", "flow_weight"):
             value = getattr(self, name)
             if not (value >= 0.0 and value < float("inf")):
                 raise ValueError(f"loss {name} must be a finite number >= 0, got {value}")
@@ -111,8 +112,8 @@ def camera_loss(pose_iters, gt_pose, cfg: LossConfig) -> dict:
 
 
 def total_loss(out, batch, cfg: LossConfig, match=None) -> tuple[jnp.ndarray, dict]:
-    """out: SequenceOut; batch: Batch arrays (jnp); match: (loss, hit rate) of `matching.match_loss` when
-    `cfg.match_weight` > 0. -> (objective, named scalars)."""
+    """out: SequenceOut; batch: Batch arrays (jnp); match: (loss, hit rate) of `matching.match_loss` and
+    `matching.flow_loss` when `cfg.match_weight` or `cfg.flow_weight` > 0. -> (objective, named scalars)."""
     depth, points, valid = batch.depth, batch.world_points, batch.valid
     if batch.head_frames is not None:  # the heads ran on these K frames only
         depth, points, valid = (jnp.take(x, batch.head_frames, axis=1) for x in (depth, points, valid))
@@ -128,9 +129,9 @@ def total_loss(out, batch, cfg: LossConfig, match=None) -> tuple[jnp.ndarray, di
                  + cfg.depth_weight * (dep["conf"] + dep["reg"] + dep["grad"])
                  + cfg.point_weight * (pts["conf"] + pts["reg"] + pts["grad"]))
     extra = {}
-    if cfg.match_weight > 0:
-        objective = objective + cfg.match_weight * match[0]
-        extra = {"match_ce": match[0], "match_hit": match[1]}
+    if cfg.match_weight > 0 or cfg.flow_weight > 0:
+        objective = objective + cfg.match_weight * match[0] + cfg.flow_weight * match[2]
+        extra = {"match_ce": match[0], "match_hit": match[1], "flow_mse": match[2]}
     parts = {"objective": objective, **extra, **{f"depth_{k}": v for k, v in dep.items()},
              **{f"point_{k}": v for k, v in pts.items()}, **{f"camera_{k}": v for k, v in cam.items()},
              "max_conf": jnp.maximum(jnp.max(out.depth_conf), jnp.max(out.world_points_conf))}  # drift watch

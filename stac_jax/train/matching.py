@@ -56,6 +56,31 @@ def match_targets(depth, world_points, valid, extrinsic, intrinsic, patch: int) 
     return target.reshape(s * gh * gw, s * gh * gw)
 
 
+def flow_targets(matches: np.ndarray, frames: int, grid: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """[S·M, S·M] match targets -> (flow [S·M, 2] float32, has [S·M] bool): for each patch with a match in the
+    previous frame, where its centre point is there minus where it is here, in patches (row, column; the first
+    match in raster order); 0 and False elsewhere (frame 0, unmatched patches)."""
+    m = grid[0] * grid[1]
+    flow, has = np.zeros((frames * m, 2), np.float32), np.zeros(frames * m, bool)
+    for a in range(m, frames * m):
+        prev = (a // m - 1) * m
+        hits = np.flatnonzero(matches[a, prev:prev + m])
+        if len(hits):
+            here, there = a % m, hits[0]
+            flow[a] = (there // grid[1] - here // grid[1], there % grid[1] - here % grid[1])
+            has[a] = True
+    return flow, has
+
+
+def flow_loss(layer_tokens, flow, has, cfg: ModelConfig):
+    """Mean squared error between the first two channels of the global attention block's output at each patch
+    (layer_tokens [B, S, P, 2C], channels C, C+1) and its flow [B, S·M, 2] where has [B, S·M]: a readable flow."""
+    b, s, p, _ = layer_tokens.shape
+    got = layer_tokens[:, :, cfg.patch_start_idx:, cfg.embed_dim:cfg.embed_dim + 2].reshape(b, -1, 2)
+    err = jnp.sum(jnp.square(got - flow), axis=-1)
+    return jnp.sum(jnp.where(has, err, 0.0)) / jnp.maximum(jnp.sum(has), 1)
+
+
 def global_projections(params, cfg: ModelConfig, layer: int, tokens, pos):
     """Layer `layer`'s global-attention queries and keys, recomputed: tokens [B, N, C] (its frame block's output),
     pos [N, 2] -> (q, k) [B, N, H, D] (LayerNorm, the qkv projection, q/k-norm, RoPE: what `layers.Attention`
