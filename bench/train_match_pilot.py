@@ -91,6 +91,7 @@ def main():
     ap.add_argument("--focal-weight", type=float, default=LossConfig.focal_weight)
     ap.add_argument("--camera-weight", type=float, default=LossConfig.camera_weight)
     ap.add_argument("--pos-embed-std", type=float, default=0.02)
+    ap.add_argument("--pos-embed-init", default="normal", choices=["normal", "sincos"])
     ap.add_argument("--flow-weight", type=float, default=0.0, help="also the flow loss (train/matching.flow_loss)")
     ap.add_argument("--heldout", type=int, default=48)
     ap.add_argument("--out", default="bench/out/train_match_pilot.json")
@@ -108,7 +109,8 @@ def main():
         cfg = TrainConfig(size=ModelSize(args.size), data=data, steps=args.steps,
                           loss=LossConfig(match_weight=weight, match_layer=args.layer, flow_weight=args.flow_weight,
                                           focal_weight=args.focal_weight, camera_weight=args.camera_weight),
-                          optim=OptimConfig(lr=args.lr, warmup_steps=50), pos_embed_std=args.pos_embed_std)
+                          optim=OptimConfig(lr=args.lr, warmup_steps=50), pos_embed_std=args.pos_embed_std,
+                          pos_embed_init=args.pos_embed_init)
         _, step = train_step_for(cfg)
         params, opt = fresh_state(cfg)
         start, log = time.perf_counter(), []

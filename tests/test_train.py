@@ -330,6 +330,8 @@ def test_command_line_loss_weights_reach_the_config(tmp_path, capsys):
                                                              "--match-head", "2"]))
     assert (cfg.loss.match_weight, cfg.loss.match_layer, cfg.loss.match_head, cfg.data.matches) == (0.5, 3, 2, True)
     assert config_from_args(build_parser().parse_args(base + ["--pos-embed-std", "0.7"])).pos_embed_std == 0.7
+    assert config_from_args(build_parser().parse_args(base + ["--pos-embed-init", "sincos"])).pos_embed_init.value \
+        == "sincos"
     assert cli_main(base + ["--match-weight", "1", "--match-layer", "9"]) == 2
     assert "match_layer must be in [0, 6)" in capsys.readouterr().err
 
@@ -392,3 +394,24 @@ def test_pos_embed_std_scales_only_the_encoder_position_table():
     np.testing.assert_array_equal(table(fresh_state(cfg)[0]), table(wide))
     with pytest.raises(ValueError, match="pos_embed_std must be a positive finite number, got 0.0"):
         dataclasses.replace(CFG, pos_embed_std=0.0)
+
+
+def test_sincos_position_table_is_the_2d_sin_cos_of_row_and_column():
+    from stac_jax.train.loop import PositionTable
+
+    params = init_params(MICRO, 0, pos_embed_std=0.7, table=PositionTable.SINCOS)
+    table = np.asarray(params["aggregator"]["patch_embed"]["pos_embed"])[0]  # [1 + g², C]
+    g, c = int(round(np.sqrt(len(table) - 1))), table.shape[1]
+    assert g >= 2
+    quarter = c // 4
+    np.testing.assert_array_equal(table[0], 0.0)  # the class token's row
+    for r, col in ((0, 0), (0, g - 1), (g - 1, 0), (g - 1, g - 1)):
+        row = table[1 + r * g + col]
+        for k in range(quarter):
+            f = 1.0 / 10000.0 ** (k / quarter)
+            np.testing.assert_allclose(row[[k, quarter + k, 2 * quarter + k, 3 * quarter + k]],
+                                       [np.sin(r * f), np.cos(r * f), np.sin(col * f), np.cos(col * f)], atol=1e-6)
+    cfg = TrainConfig.from_dict({**dataclasses.replace(CFG, pos_embed_init="sincos").to_dict()})
+    assert cfg.pos_embed_init is PositionTable.SINCOS
+    with pytest.raises(ValueError, match="unknown PositionTable 'grid'"):
+        dataclasses.replace(CFG, pos_embed_init="grid")

@@ -54,6 +54,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scale-from", default="first", choices=list(SCALE_FROM),
                    help="normalisation unit: mean point distance of the first frame (causal) or of all frames (VGGT)")
     p.add_argument("--init-seed", type=int, default=0)
+    p.add_argument("--pos-embed-init", default="normal", choices=["normal", "sincos"],
+                   help="the fresh encoder position table: normal draws, or a 2D sin-cos table (MAE)")
     p.add_argument("--pos-embed-std", type=float, default=0.02,
                    help="std of the fresh encoder position table (DINOv2's 0.02; docs/TRAINING.md, session 13)")
     p.add_argument("--init-from", default=None, metavar="CHECKPOINT",
@@ -78,7 +80,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
                                        flow_weight=args.flow_weight,
                                        match_head=args.match_head),
                        steps=args.steps, chunk=args.chunk, dtype=args.dtype, remat=args.remat, forward=args.forward,
-                       init_seed=args.init_seed, init_from=args.init_from, pos_embed_std=args.pos_embed_std, checkpoint_every=args.checkpoint_every)
+                       init_seed=args.init_seed, init_from=args.init_from, pos_embed_std=args.pos_embed_std,
+                       pos_embed_init=args.pos_embed_init, checkpoint_every=args.checkpoint_every)
 
 
 def main(argv=None) -> int:

@@ -13,6 +13,7 @@ Every file is written to a temporary name and renamed, so a killed run leaves no
 from __future__ import annotations
 
 import dataclasses
+import enum
 import json
 import os
 import shutil
@@ -40,6 +41,25 @@ DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
 MAX_SKIPPED_IN_A_ROW = 10  # consecutive skipped (non-finite) updates after which a run counts as diverged
 
 
+class PositionTable(enum.Enum):
+    """How a fresh encoder position table is drawn."""
+
+    NORMAL = "normal"  # normal(0, pos_embed_std), as DINOv2 (0.02)
+    SINCOS = "sincos"  # fixed-frequency 2D sin-cos (MAE): half the channels by row, half by column, times
+    # pos_embed_std / 0.7 (sin-cos values have std ~0.7); differences of positions are then smooth in the channels
+
+
+def sincos_table(grid: int, channels: int) -> np.ndarray:
+    """[1 + grid², C] 2D sin-cos position table (the first row, the class token's, 0)."""
+    if channels % 4:
+        raise ValueError(f"a sin-cos table needs channels divisible by 4, got {channels}")
+    quarter = channels // 4
+    freq = 1.0 / 10000.0 ** (np.arange(quarter) / quarter)  # [C/4]
+    rows, cols = np.meshgrid(np.arange(grid), np.arange(grid), indexing="ij")
+    parts = [f(np.outer(axis.reshape(-1), freq)) for axis in (rows, cols) for f in (np.sin, np.cos)]
+    return np.concatenate([np.zeros((1, channels)), np.concatenate(parts, axis=1)], axis=0)
+
+
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
     size: ModelSize = ModelSize.SMALL
@@ -54,11 +74,13 @@ class TrainConfig:
     init_seed: int = 0
     init_from: str | None = None  # a stac_jax checkpoint whose params start the run (fine-tuning); None: init_seed
     pos_embed_std: float = 0.02  # std of the fresh encoder position table (DINOv2's 0.02; larger: readable position)
+    pos_embed_init: PositionTable = PositionTable.NORMAL  # how it is drawn
     checkpoint_every: int = 50
     keep: int = 2
 
     def __post_init__(self):
         object.__setattr__(self, "size", as_enum(ModelSize, self.size))
+        object.__setattr__(self, "pos_embed_init", as_enum(PositionTable, self.pos_embed_init))
         if self.dtype not in DTYPES:
             raise ValueError(f"dtype must be one of {sorted(DTYPES)}, got {self.dtype!r}")
         if not 0.0 < self.pos_embed_std < float("inf"):
@@ -88,6 +110,7 @@ class TrainConfig:
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d["size"] = self.size.value
+        d["pos_embed_init"] = self.pos_embed_init.value
         return d
 
     @classmethod
@@ -101,13 +124,14 @@ _TOKEN_STD = {"pos_embed": 0.02, "cls_token": 1e-6, "register_tokens": 1e-6, "ca
               "register_token": 1e-6, "mask_token": 0.0, "empty_pose_tokens": 0.0}
 
 
-def init_params(cfg: ModelConfig, seed: int, pos_embed_std: float = _TOKEN_STD["pos_embed"]):
+def init_params(cfg: ModelConfig, seed: int, pos_embed_std: float = _TOKEN_STD["pos_embed"],
+                table: PositionTable = PositionTable.NORMAL):
     """Freshly initialised params (a Flax param tree), drawn in numpy from the tree's shapes.
 
     Flax's own `init` compiles the whole forward (~1 min on 2 CPU cores even for the micro model); the rules
     here are the modules' defaults: Dense/Conv kernels LeCun normal (std 1/sqrt(fan_in)), biases 0, LayerNorm
     scales 1, LayerScale gammas 0.01, learned tokens normal(std in `_TOKEN_STD`; the encoder's position table's
-    `pos_embed_std`, DINOv2's 0.02 by default). Deterministic in `seed`.
+    `pos_embed_std`, DINOv2's 0.02 by default, or a sin-cos `table`). Deterministic in `seed`.
     """
     stds = {**_TOKEN_STD, "pos_embed": pos_embed_std}
     rng = np.random.default_rng([seed, 0x1417])
@@ -123,6 +147,9 @@ def init_params(cfg: ModelConfig, seed: int, pos_embed_std: float = _TOKEN_STD["
             return np.ones(x.shape, np.float32)
         if name == "gamma":
             return np.full(x.shape, 0.01, np.float32)
+        if name == "pos_embed" and table is PositionTable.SINCOS:
+            grid = int(round(np.sqrt(x.shape[1] - 1)))
+            return (sincos_table(grid, x.shape[2])[None] * (pos_embed_std / 0.7)).astype(np.float32)
         if name in stds:
             return (rng.normal(0.0, 1.0, x.shape) * stds[name]).astype(np.float32)
         raise ValueError(f"no initialisation rule for param {jax.tree_util.keystr(path)}")
@@ -147,7 +174,7 @@ def fresh_state(cfg: TrainConfig):
     """(params, optimiser state) at step 0, committed to the default device like restored ones, so fresh and
     resumed runs share one compiled step (uncommitted arrays would compile it a second time)."""
     optimizer, _ = train_step_for(cfg)
-    params = (init_params(cfg.model, cfg.init_seed, cfg.pos_embed_std) if cfg.init_from is None
+    params = (init_params(cfg.model, cfg.init_seed, cfg.pos_embed_std, cfg.pos_embed_init) if cfg.init_from is None
               else _params_from(cfg))
     return jax.device_put((params, optimizer.init(params)), jax.devices()[0])
 
