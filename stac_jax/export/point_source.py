@@ -2,7 +2,7 @@
 
 VGGT-family models predict both; VGGT's demos offer both and default to the depth branch. On the bundled sample and
 on 24 held-out synthetic sequences the depth branch scores the better cloud (bench/points_source.py,
-bench/RESULTS.md), so `stac-jax reconstruct` exports it by default. STAC's cache always places tokens by the point
+docs/TRAINING.md "Session 12"), so `stac-jax reconstruct` exports it by default. STAC's cache always places tokens by the point
 head (the paper's choice); this only picks what is written out.
 """
 from __future__ import annotations

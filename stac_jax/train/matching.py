@@ -11,7 +11,7 @@ cross-entropy of the head's attention restricted to earlier frames' patches agai
 so the head's output at a is (mostly) the value of the matching tokens: what a relative pose can be read from.
 No model or parameter change: the queries are recomputed from the layer's input (`ModelOut.layers`, the frame
 block's output) with the layer's own params, the keys are the model's (`ModelOut.agg_k`, post-norm, post-RoPE);
-`tests/test_train.py` checks the recomputed keys equal the model's.
+`tests/test_train_matching.py` checks the recomputed keys equal the model's.
 
 Shape letters: `B` batch, `S` frames, `P` tokens per frame, `M` patches per frame, `H` heads, `D` head dim.
 """
