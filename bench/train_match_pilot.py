@@ -20,6 +20,7 @@ import os
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from stac_jax.attention import AttentionImpl
@@ -28,7 +29,7 @@ from stac_jax.train.data import DataConfig, make_batch, to_device
 from stac_jax.train.forward import causal_forward
 from stac_jax.train.losses import LossConfig, camera_loss
 from stac_jax.train.loop import TrainConfig, fresh_state, train_step_for
-from stac_jax.train.matching import match_loss
+from stac_jax.train.matching import match_logits, match_loss
 from stac_jax.train.optim import OptimConfig
 from stac_jax.train.sizes import ModelSize
 from stac_jax.eval.synthetic.training import Split
@@ -44,6 +45,18 @@ def flow_probe(features, flows) -> float:
     return float(1.0 - np.sum(resid ** 2) / np.sum((flows[half:] - flows[half:].mean(axis=0)) ** 2))
 
 
+def logit_bound(params, layer: int) -> float:
+    """The largest logit q·k/√D the layer's q/k-norms allow: a LayerNorm output γ⊙n + β (‖n‖ = √D) has norm at
+    most max|γ|·√D + ‖β‖; at γ = 1, β = 0 the bound is √D (4 for `tiny`'s D = 16)."""
+    attn = params["aggregator"]["layers"]["global_blocks"]["attn"]
+
+    def norm_bound(name):
+        gamma, beta = (np.asarray(attn[name][key][layer]) for key in ("scale", "bias"))
+        return np.abs(gamma).max() * np.sqrt(gamma.size) + np.linalg.norm(beta)
+
+    return float(norm_bound("q_norm") * norm_bound("k_norm") / np.sqrt(attn["q_norm"]["scale"].shape[-1]))
+
+
 def evaluate(cfg: TrainConfig, params, batches) -> dict:
     """Held-out camera terms, prediction spread and match hit rate of `params`."""
     model = CausalVGGT(cfg.model, np.float32, attention=AttentionImpl.XLA_DENSE)
@@ -56,12 +69,17 @@ def evaluate(cfg: TrainConfig, params, batches) -> dict:
         out = causal_forward(model, params, batch.images, cfg.chunk, return_layers=True)
         cam = camera_loss(out.pose_iters, batch.pose_enc, cfg.loss)
         ce, hit = match_loss(params, cfg.model, layer, head, out.layers[layer], out.agg_k[layer], batch.matches, grid)
-        return cam["T"], cam["R"], cam["FL"], ce, hit, out.pose_enc, out.layers[layer], out.layers[-1]
+        logits, earlier = match_logits(params, cfg.model, layer, head, out.layers[layer], out.agg_k[layer], grid)
+        prob = jax.nn.softmax(jnp.where(earlier, logits, -jnp.inf), axis=-1)
+        has = jnp.any(batch.matches, axis=-1)
+        mass = jnp.sum(jnp.where(has, jnp.sum(jnp.where(batch.matches, prob, 0.0), -1), 0.0)) / jnp.sum(has)
+        top = jnp.sum(jnp.where(has, jnp.max(jnp.where(earlier, logits, -jnp.inf), -1), 0.0)) / jnp.sum(has)
+        return (cam["T"], cam["R"], cam["FL"], ce, hit, mass, top), out.pose_enc, out.layers[layer], out.layers[-1]
 
     rows, poses, probe = [], [], {"match_layer": ([], []), "last_layer": ([], [])}
     for batch in batches:
-        t, r, f, ce, hit, pose, here, last = run(params, batch)
-        rows.append([float(t), float(r), float(f), float(ce), float(hit)])
+        scores, pose, here, last = run(params, batch)
+        rows.append([float(x) for x in scores])
         poses.append(np.asarray(pose[0]))
         flow, has = np.asarray(batch.flow[0]), np.asarray(batch.flow_valid[0])
         which, flow = np.flatnonzero(has), flow[has]
@@ -73,6 +91,7 @@ def evaluate(cfg: TrainConfig, params, batches) -> dict:
     mean = np.mean(rows, axis=0)
     poses = np.stack(poses)  # [N, S, 9]
     return {"T": mean[0], "R": mean[1], "FL": mean[2], "match_ce": mean[3], "match_hit": mean[4],
+            "match_mass": mean[5], "match_top_logit": mean[6], "logit_bound": logit_bound(params, layer),
             "pred_T_std_across_sequences": float(np.mean(np.std(poses[:, 1:, :3], axis=0))),
             **{f"flow_probe_r2_{name}": flow_probe(np.concatenate(x), np.concatenate(y))
                for name, (x, y) in probe.items()}}
@@ -92,6 +111,8 @@ def main():
     ap.add_argument("--camera-weight", type=float, default=LossConfig.camera_weight)
     ap.add_argument("--pos-embed-std", type=float, default=0.02)
     ap.add_argument("--pos-embed-init", default="normal", choices=["normal", "sincos"])
+    ap.add_argument("--layer-scale-init", type=float, default=0.01)
+    ap.add_argument("--qk-norm-init", type=float, default=1.0)
     ap.add_argument("--flow-weight", type=float, default=0.0, help="also the flow loss (train/matching.flow_loss)")
     ap.add_argument("--heldout", type=int, default=48)
     ap.add_argument("--out", default="bench/out/train_match_pilot.json")
@@ -110,7 +131,8 @@ def main():
                           loss=LossConfig(match_weight=weight, match_layer=args.layer, flow_weight=args.flow_weight,
                                           focal_weight=args.focal_weight, camera_weight=args.camera_weight),
                           optim=OptimConfig(lr=args.lr, warmup_steps=50), pos_embed_std=args.pos_embed_std,
-                          pos_embed_init=args.pos_embed_init)
+                          pos_embed_init=args.pos_embed_init, layer_scale_init=args.layer_scale_init,
+                          qk_norm_init=args.qk_norm_init)
         _, step = train_step_for(cfg)
         params, opt = fresh_state(cfg)
         start, log = time.perf_counter(), []
@@ -124,7 +146,12 @@ def main():
                 print(f"weight {weight} step {i + 1} {tail} {time.perf_counter() - start:.0f} s", flush=True)
         run = {"match_weight": weight, "train_seconds": time.perf_counter() - start,
                "train_last250": {k: float(np.median([r[k] for r in log[-250:]])) for k in log[-1]},
-               "heldout": evaluate(cfg, params, heldout)}
+               "heldout": evaluate(cfg, params, heldout),
+               "layer_scale_mean_abs": {kind: [round(float(x), 4) for x in np.abs(np.asarray(
+                   params["aggregator"]["layers"][kind]["ls1"]["gamma"])).mean(axis=-1)]
+                   for kind in ("frame_blocks", "global_blocks")},
+               "qk_norm_scale_mean_abs": [round(float(x), 4) for x in np.abs(np.asarray(
+                   params["aggregator"]["layers"]["global_blocks"]["attn"]["q_norm"]["scale"])).mean(axis=-1)]}
         print(json.dumps(run), flush=True)
         if args.save:
             from stac_jax.checkpoint import save

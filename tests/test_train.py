@@ -415,3 +415,47 @@ def test_sincos_position_table_is_the_2d_sin_cos_of_row_and_column():
     assert cfg.pos_embed_init is PositionTable.SINCOS
     with pytest.raises(ValueError, match="unknown PositionTable 'grid'"):
         dataclasses.replace(CFG, pos_embed_init="grid")
+
+
+def test_layer_scale_init_sets_every_gamma_and_nothing_else():
+    default, full = init_params(MICRO, 0), init_params(MICRO, 0, layer_scale=1.0)
+    gammas = 0
+    for (path, a), (_, b) in zip(jax.tree_util.tree_leaves_with_path(default),
+                                 jax.tree_util.tree_leaves_with_path(full)):
+        if jax.tree_util.keystr(path).endswith("['gamma']"):
+            gammas += 1
+            np.testing.assert_array_equal(a, np.float32(0.01))
+            np.testing.assert_array_equal(b, 1.0)
+        else:
+            np.testing.assert_array_equal(a, b)
+    assert gammas >= 6  # encoder, frame, global and camera-trunk blocks, two each
+    cfg = TrainConfig.from_dict(dataclasses.replace(CFG, layer_scale_init=1.0).to_dict())
+    assert cfg.layer_scale_init == 1.0
+    gamma = lambda p: np.asarray(p["aggregator"]["layers"]["global_blocks"]["ls1"]["gamma"])  # noqa: E731
+    np.testing.assert_array_equal(gamma(fresh_state(cfg)[0]), gamma(full))
+    assert config_from_args(build_parser().parse_args(["--out", "x", "--steps", "1", "--layer-scale-init", "0.5"])) \
+        .layer_scale_init == 0.5
+    with pytest.raises(ValueError, match="layer_scale_init must be a positive finite number, got 0.0"):
+        dataclasses.replace(CFG, layer_scale_init=0.0)
+
+
+def test_qk_norm_init_sets_only_the_attention_q_and_k_norm_scales():
+    default, sharp = init_params(MICRO, 0), init_params(MICRO, 0, qk_norm=2.0)
+    changed = 0
+    for (path, a), (_, b) in zip(jax.tree_util.tree_leaves_with_path(default),
+                                 jax.tree_util.tree_leaves_with_path(sharp)):
+        name = jax.tree_util.keystr(path)
+        if name.endswith("['q_norm']['scale']") or name.endswith("['k_norm']['scale']"):
+            changed += 1
+            np.testing.assert_array_equal(a, 1.0)
+            np.testing.assert_array_equal(b, 2.0)
+        else:
+            np.testing.assert_array_equal(a, b, err_msg=name)  # other LayerNorm scales stay 1
+    assert changed >= 4  # q and k of the frame and global attentions at least
+    cfg = TrainConfig.from_dict(dataclasses.replace(CFG, qk_norm_init=2.0).to_dict())
+    q = lambda p: np.asarray(p["aggregator"]["layers"]["frame_blocks"]["attn"]["q_norm"]["scale"])  # noqa: E731
+    np.testing.assert_array_equal(q(fresh_state(cfg)[0]), q(sharp))
+    assert config_from_args(build_parser().parse_args(["--out", "x", "--steps", "1", "--qk-norm-init", "3"])) \
+        .qk_norm_init == 3.0
+    with pytest.raises(ValueError, match="qk_norm_init must be a positive finite number, got -1.0"):
+        dataclasses.replace(CFG, qk_norm_init=-1.0)

@@ -58,6 +58,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the fresh encoder position table: normal draws, or a 2D sin-cos table (MAE)")
     p.add_argument("--pos-embed-std", type=float, default=0.02,
                    help="std of the fresh encoder position table (DINOv2's 0.02; docs/TRAINING.md, session 13)")
+    p.add_argument("--layer-scale-init", type=float, default=0.01,
+                   help="the fresh LayerScale gammas (VGGT's 0.01; 1: full residual branches; docs/TRAINING.md, session 14)")
+    p.add_argument("--qk-norm-init", type=float, default=1.0,
+                   help="the fresh q/k-norm scales (1; attention logits are bounded by its square times sqrt(head dim))")
     p.add_argument("--init-from", default=None, metavar="CHECKPOINT",
                    help="start from this stac_jax checkpoint's params (fine-tuning; fresh optimiser state)")
     p.add_argument("--checkpoint-every", type=int, default=50)
@@ -81,7 +85,9 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
                                        match_head=args.match_head),
                        steps=args.steps, chunk=args.chunk, dtype=args.dtype, remat=args.remat, forward=args.forward,
                        init_seed=args.init_seed, init_from=args.init_from, pos_embed_std=args.pos_embed_std,
-                       pos_embed_init=args.pos_embed_init, checkpoint_every=args.checkpoint_every)
+                       pos_embed_init=args.pos_embed_init, layer_scale_init=args.layer_scale_init,
+                       qk_norm_init=args.qk_norm_init,
+                       checkpoint_every=args.checkpoint_every)
 
 
 def main(argv=None) -> int:

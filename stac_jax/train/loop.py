@@ -75,6 +75,8 @@ class TrainConfig:
     init_from: str | None = None  # a stac_jax checkpoint whose params start the run (fine-tuning); None: init_seed
     pos_embed_std: float = 0.02  # std of the fresh encoder position table (DINOv2's 0.02; larger: readable position)
     pos_embed_init: PositionTable = PositionTable.NORMAL  # how it is drawn
+    layer_scale_init: float = 0.01  # the fresh LayerScale gammas (VGGT's and DINOv2's 0.01; 1: full residual branches)
+    qk_norm_init: float = 1.0  # the fresh q/k-norm scales: attention logits are bounded by qk_norm_init² · √D
     checkpoint_every: int = 50
     keep: int = 2
 
@@ -85,6 +87,9 @@ class TrainConfig:
             raise ValueError(f"dtype must be one of {sorted(DTYPES)}, got {self.dtype!r}")
         if not 0.0 < self.pos_embed_std < float("inf"):
             raise ValueError(f"pos_embed_std must be a positive finite number, got {self.pos_embed_std}")
+        for name in ("layer_scale_init", "qk_norm_init"):
+            if not 0.0 < getattr(self, name) < float("inf"):
+                raise ValueError(f"{name} must be a positive finite number, got {getattr(self, name)}")
         if self.steps < 1 or self.checkpoint_every < 1 or self.keep < 1:
             raise ValueError("steps, checkpoint_every and keep must be >= 1")
         if self.forward not in METHODS:
@@ -125,12 +130,12 @@ _TOKEN_STD = {"pos_embed": 0.02, "cls_token": 1e-6, "register_tokens": 1e-6, "ca
 
 
 def init_params(cfg: ModelConfig, seed: int, pos_embed_std: float = _TOKEN_STD["pos_embed"],
-                table: PositionTable = PositionTable.NORMAL):
+                table: PositionTable = PositionTable.NORMAL, layer_scale: float = 0.01, qk_norm: float = 1.0):
     """Freshly initialised params (a Flax param tree), drawn in numpy from the tree's shapes.
 
     Flax's own `init` compiles the whole forward (~1 min on 2 CPU cores even for the micro model); the rules
     here are the modules' defaults: Dense/Conv kernels LeCun normal (std 1/sqrt(fan_in)), biases 0, LayerNorm
-    scales 1, LayerScale gammas 0.01, learned tokens normal(std in `_TOKEN_STD`; the encoder's position table's
+    scales 1 (the attention's q/k-norm scales `qk_norm`), LayerScale gammas `layer_scale` (0.01, VGGT's), learned tokens normal(std in `_TOKEN_STD`; the encoder's position table's
     `pos_embed_std`, DINOv2's 0.02 by default, or a sin-cos `table`). Deterministic in `seed`.
     """
     stds = {**_TOKEN_STD, "pos_embed": pos_embed_std}
@@ -144,9 +149,10 @@ def init_params(cfg: ModelConfig, seed: int, pos_embed_std: float = _TOKEN_STD["
         if name == "bias":
             return np.zeros(x.shape, np.float32)
         if name == "scale":
-            return np.ones(x.shape, np.float32)
+            qk = len(path) >= 2 and path[-2].key in ("q_norm", "k_norm")
+            return np.full(x.shape, qk_norm if qk else 1.0, np.float32)
         if name == "gamma":
-            return np.full(x.shape, 0.01, np.float32)
+            return np.full(x.shape, layer_scale, np.float32)
         if name == "pos_embed" and table is PositionTable.SINCOS:
             grid = int(round(np.sqrt(x.shape[1] - 1)))
             return (sincos_table(grid, x.shape[2])[None] * (pos_embed_std / 0.7)).astype(np.float32)
@@ -174,7 +180,8 @@ def fresh_state(cfg: TrainConfig):
     """(params, optimiser state) at step 0, committed to the default device like restored ones, so fresh and
     resumed runs share one compiled step (uncommitted arrays would compile it a second time)."""
     optimizer, _ = train_step_for(cfg)
-    params = (init_params(cfg.model, cfg.init_seed, cfg.pos_embed_std, cfg.pos_embed_init) if cfg.init_from is None
+    params = (init_params(cfg.model, cfg.init_seed, cfg.pos_embed_std, cfg.pos_embed_init, cfg.layer_scale_init,
+                          cfg.qk_norm_init) if cfg.init_from is None
               else _params_from(cfg))
     return jax.device_put((params, optimizer.init(params)), jax.devices()[0])
 

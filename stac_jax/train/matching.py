@@ -101,9 +101,9 @@ def patch_index(cfg: ModelConfig, frames: int, tokens_per_frame: int) -> np.ndar
     return (np.arange(frames)[:, None] * tokens_per_frame + cfg.patch_start_idx + np.arange(m)[None]).reshape(-1)
 
 
-def match_loss(params, cfg: ModelConfig, layer: int, head: int, layer_tokens, keys, targets, grid: tuple[int, int]):
-    """layer_tokens [B, S, P, 2C] (ModelOut.layers[layer]), keys [B, S·P, H, D] (ModelOut.agg_k[layer]), targets
-    [B, S·M, S·M] bool, grid (h, w) patches -> (loss, fraction of queries whose best earlier key is a target)."""
+def match_logits(params, cfg: ModelConfig, layer: int, head: int, layer_tokens, keys, grid: tuple[int, int]):
+    """layer_tokens [B, S, P, 2C] (ModelOut.layers[layer]), keys [B, S·P, H, D] (ModelOut.agg_k[layer]) ->
+    (logits [B, S·M, S·M] of the head between patches, earlier [S·M, S·M] bool: key frame before query frame)."""
     b, s, p, _ = layer_tokens.shape
     pos = jnp.tile(patch_positions(*grid, cfg.patch_start_idx), (s, 1))  # [S·P, 2]
     q, _ = global_projections(params, cfg, layer, layer_tokens[..., : cfg.embed_dim].reshape(b, s * p, -1), pos)
@@ -111,7 +111,13 @@ def match_loss(params, cfg: ModelConfig, layer: int, head: int, layer_tokens, ke
     qh, kh = q[:, idx, head], keys[:, idx, head]  # [B, S·M, D]
     logits = jnp.einsum("bqd,bkd->bqk", qh, kh.astype(F32)) / np.sqrt(qh.shape[-1])
     frame = np.repeat(np.arange(s), len(idx) // s)
-    earlier = jnp.asarray(frame[None, :] < frame[:, None])  # [S·M, S·M] key frame before query frame
+    return logits, jnp.asarray(frame[None, :] < frame[:, None])
+
+
+def match_loss(params, cfg: ModelConfig, layer: int, head: int, layer_tokens, keys, targets, grid: tuple[int, int]):
+    """layer_tokens [B, S, P, 2C] (ModelOut.layers[layer]), keys [B, S·P, H, D] (ModelOut.agg_k[layer]), targets
+    [B, S·M, S·M] bool, grid (h, w) patches -> (loss, fraction of queries whose best earlier key is a target)."""
+    logits, earlier = match_logits(params, cfg, layer, head, layer_tokens, keys, grid)
     has = jnp.any(targets, axis=-1)  # [B, S·M]
     log_all = jax.nn.logsumexp(jnp.where(earlier, logits, -jnp.inf), axis=-1)
     log_match = jax.nn.logsumexp(jnp.where(targets, logits, -jnp.inf), axis=-1)
