@@ -329,6 +329,12 @@ def test_command_line_loss_weights_reach_the_config(tmp_path, capsys):
     cfg = config_from_args(build_parser().parse_args(base + ["--match-weight", "0.5", "--match-layer", "3",
                                                              "--match-head", "2"]))
     assert (cfg.loss.match_weight, cfg.loss.match_layer, cfg.loss.match_head, cfg.data.matches) == (0.5, 3, 2, True)
+    assert not cfg.loss.match_moved_only
+    cfg = config_from_args(build_parser().parse_args(base + ["--match-weight", "1", "--match-moved-only",
+                                                             "--match-radius", "2"]))
+    assert (cfg.loss.match_moved_only, cfg.loss.match_radius) == (True, 2)
+    assert cli_main(base + ["--match-weight", "1", "--match-radius", "-1"]) == 2
+    assert "match_radius must be >= 0, got -1" in capsys.readouterr().err
     assert config_from_args(build_parser().parse_args(base + ["--pos-embed-std", "0.7"])).pos_embed_std == 0.7
     assert config_from_args(build_parser().parse_args(base + ["--pos-embed-init", "sincos"])).pos_embed_init.value \
         == "sincos"

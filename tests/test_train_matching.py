@@ -77,7 +77,7 @@ def test_recomputed_keys_equal_the_models_and_the_loss_is_a_plain_softmax_cross_
     idx = patch_index(MICRO, S, p)
     qh, kh, t = np.asarray(q[0, idx, head]), np.asarray(out.agg_k[layer][0, idx, head]), np.asarray(batch.matches[0])
     m = len(idx) // S
-    losses, hits = [], []
+    losses, hits, moved = [], [], []
     for a in range(len(idx)):
         if not t[a].any():
             continue
@@ -86,10 +86,33 @@ def test_recomputed_keys_equal_the_models_and_the_loss_is_a_plain_softmax_cross_
         prob = np.exp(logits - logits.max()) / np.exp(logits - logits.max()).sum()
         losses.append(-np.log(prob[t[a, keys]].sum()))
         hits.append(t[a, keys[np.argmax(logits)]])
-    ce, hit = match_loss(params, MICRO, layer, head, out.layers[layer], out.agg_k[layer], batch.matches,
-                         (RES // PATCH, RES // PATCH))
+        moved.append(not any(t[a, j * m + a % m] for j in range(a // m)))  # no match at its own grid position
+    grid = (RES // PATCH, RES // PATCH)
+    ce, hit = match_loss(params, MICRO, layer, head, out.layers[layer], out.agg_k[layer], batch.matches, grid)
     assert float(ce) == pytest.approx(np.mean(losses), rel=1e-4)
     assert float(hit) == pytest.approx(np.mean(hits))
+    moved = np.asarray(moved)
+    assert 0 < moved.sum() < len(moved)  # the batch has both kinds, so the filter is tested
+    ce, hit = match_loss(params, MICRO, layer, head, out.layers[layer], out.agg_k[layer], batch.matches, grid,
+                         moved_only=True)
+    assert float(ce) == pytest.approx(np.mean(np.asarray(losses)[moved]), rel=1e-4)
+    assert float(hit) == pytest.approx(np.mean(np.asarray(hits)[moved]))
+    g, radius = RES // PATCH, 1
+    near_losses, near_hits = [], []
+    for a in range(len(idx)):
+        keys = np.array([b for b in range((a // m) * m)
+                         if abs(b % m // g - a % m // g) <= radius and abs(b % m % g - a % m % g) <= radius], int)
+        if not t[a, keys].any():
+            continue
+        logits = kh[keys] @ qh[a] / np.sqrt(qh.shape[-1])
+        prob = np.exp(logits - logits.max()) / np.exp(logits - logits.max()).sum()
+        near_losses.append(-np.log(prob[t[a, keys]].sum()))
+        near_hits.append(t[a, keys[np.argmax(logits)]])
+    assert 0 < len(near_losses) <= len(losses) and np.mean(near_losses) < np.mean(losses)  # fewer rivals
+    ce, hit = match_loss(params, MICRO, layer, head, out.layers[layer], out.agg_k[layer], batch.matches, grid,
+                         radius=radius)
+    assert float(ce) == pytest.approx(np.mean(near_losses), rel=1e-4)
+    assert float(hit) == pytest.approx(np.mean(near_hits))
 
 
 def test_a_step_with_the_match_loss_lowers_it_and_bad_settings_are_refused():

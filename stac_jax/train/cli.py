@@ -48,6 +48,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="weight of the flow loss: two channels of that layer's output = each patch's true flow")
     p.add_argument("--match-layer", type=int, default=0, help="the aggregator layer the match loss supervises")
     p.add_argument("--match-head", type=int, default=0, help="the head of that layer")
+    p.add_argument("--match-moved-only", action="store_true",
+                   help="the match loss counts only patches whose match moved off their grid position")
+    p.add_argument("--match-radius", type=int, default=0,
+                   help="> 0: the match softmax runs over earlier patches within this many patches of the query's")
     p.add_argument("--data-seed", type=int, default=0)
     p.add_argument("--max-step-deg", type=float, default=60.0,
                    help="largest camera step per frame of the synthetic paths (3-60 degrees, log-uniform from 3)")
@@ -82,7 +86,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
                        loss=LossConfig(camera_weight=args.camera_weight, focal_weight=args.focal_weight,
                                        match_weight=args.match_weight, match_layer=args.match_layer,
                                        flow_weight=args.flow_weight,
-                                       match_head=args.match_head),
+                                       match_head=args.match_head, match_moved_only=args.match_moved_only,
+                                       match_radius=args.match_radius),
                        steps=args.steps, chunk=args.chunk, dtype=args.dtype, remat=args.remat, forward=args.forward,
                        init_seed=args.init_seed, init_from=args.init_from, pos_embed_std=args.pos_embed_std,
                        pos_embed_init=args.pos_embed_init, layer_scale_init=args.layer_scale_init,

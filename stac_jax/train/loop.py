@@ -209,7 +209,8 @@ def make_train_step(cfg: TrainConfig, optimizer):
             patch = cfg.model.patch_size
             layer, grid = cfg.loss.match_layer, (cfg.data.height // patch, cfg.data.width // patch)
             match = match_loss(params, cfg.model, layer, cfg.loss.match_head, out.layers[layer], out.agg_k[layer],
-                               batch.matches, grid)
+                               batch.matches, grid, cfg.loss.match_moved_only,
+                               cfg.loss.match_radius)
             match = (*match, flow_loss(out.layers[layer], batch.flow, batch.flow_valid, cfg.model))
         return total_loss(out, batch, cfg.loss, match)
 

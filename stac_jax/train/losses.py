@@ -43,6 +43,8 @@ class LossConfig:
     match_weight: float = 0.0  # weight of the correspondence loss (train/matching.py); 0: off
     match_layer: int = 0  # the aggregator layer whose global attention it supervises
     match_head: int = 0  # and the head
+    match_moved_only: bool = False  # only patches whose match moved off their grid position count (matching.moved)
+    match_radius: int = 0  # > 0: the match softmax over earlier keys within this many patches (matching.near)
     flow_weight: float = 0.0  # weight of the flow loss on that layer's output (train/matching.flow_loss); 0: off
 
     def __post_init__(self):
@@ -50,6 +52,8 @@ class LossConfig:
             value = getattr(self, name)
             if not (value >= 0.0 and value < float("inf")):
                 raise ValueError(f"loss {name} must be a finite number >= 0, got {value}")
+        if self.match_radius < 0:
+            raise ValueError(f"loss match_radius must be >= 0, got {self.match_radius}")
 
 
 def _masked_mean(x, mask):

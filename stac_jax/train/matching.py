@@ -114,11 +114,35 @@ def match_logits(params, cfg: ModelConfig, layer: int, head: int, layer_tokens, 
     return logits, jnp.asarray(frame[None, :] < frame[:, None])
 
 
-def match_loss(params, cfg: ModelConfig, layer: int, head: int, layer_tokens, keys, targets, grid: tuple[int, int]):
+def moved(targets, grid: tuple[int, int]):
+    """targets [B, S·M, S·M] -> [B, S·M] bool: the patch has a match and none at its own grid position of an
+    earlier frame (attending by position alone, RoPE's easy prior, cannot find it)."""
+    m = grid[0] * grid[1]
+    cell = np.arange(targets.shape[-1]) % m
+    same = jnp.asarray(cell[:, None] == cell[None, :])  # [S·M, S·M] same grid position
+    return jnp.any(targets, axis=-1) & ~jnp.any(targets & same, axis=-1)
+
+
+def near(frames: int, grid: tuple[int, int], radius: int) -> np.ndarray:
+    """[S·M, S·M] bool: the key patch is within `radius` patches (each axis) of the query's grid position."""
+    cell = np.arange(frames * grid[0] * grid[1]) % (grid[0] * grid[1])
+    row, col = cell // grid[1], cell % grid[1]
+    return (np.abs(row[:, None] - row[None]) <= radius) & (np.abs(col[:, None] - col[None]) <= radius)
+
+
+def match_loss(params, cfg: ModelConfig, layer: int, head: int, layer_tokens, keys, targets, grid: tuple[int, int],
+               moved_only: bool = False, radius: int = 0):
     """layer_tokens [B, S, P, 2C] (ModelOut.layers[layer]), keys [B, S·P, H, D] (ModelOut.agg_k[layer]), targets
-    [B, S·M, S·M] bool, grid (h, w) patches -> (loss, fraction of queries whose best earlier key is a target)."""
+    [B, S·M, S·M] bool, grid (h, w) patches -> (loss, fraction of queries whose best earlier key is a target).
+    `moved_only`: only the patches whose match moved off their grid position (`moved`) count. `radius` > 0: the
+    softmax runs over the earlier keys within that many patches of the query's position (`near`), and only the
+    targets there count, so that attending to the neighbourhood by position alone earns nothing: only content
+    tells the match from its neighbours."""
     logits, earlier = match_logits(params, cfg, layer, head, layer_tokens, keys, grid)
-    has = jnp.any(targets, axis=-1)  # [B, S·M]
+    if radius > 0:
+        earlier = earlier & jnp.asarray(near(layer_tokens.shape[1], grid, radius))
+        targets = targets & earlier
+    has = moved(targets, grid) if moved_only else jnp.any(targets, axis=-1)  # [B, S·M]
     log_all = jax.nn.logsumexp(jnp.where(earlier, logits, -jnp.inf), axis=-1)
     log_match = jax.nn.logsumexp(jnp.where(targets, logits, -jnp.inf), axis=-1)
     per_query = jnp.where(has, log_all - jnp.where(has, log_match, 0.0), 0.0)
