@@ -63,9 +63,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pos-embed-std", type=float, default=0.02,
                    help="std of the fresh encoder position table (DINOv2's 0.02; docs/TRAINING.md, session 13)")
     p.add_argument("--layer-scale-init", type=float, default=0.01,
-                   help="the fresh LayerScale gammas (VGGT's 0.01; 1: full residual branches; docs/TRAINING.md, session 14)")
+                   help="the fresh LayerScale gammas (VGGT's 0.01; 1: full residual branches; TRAINING.md, session 14)")
     p.add_argument("--qk-norm-init", type=float, default=1.0,
-                   help="the fresh q/k-norm scales (1; attention logits are bounded by its square times sqrt(head dim))")
+                   help="the fresh q/k-norm scales (1; attention logits are bounded by its square times sqrt(D))")
     p.add_argument("--init-from", default=None, metavar="CHECKPOINT",
                    help="start from this stac_jax checkpoint's params (fine-tuning; fresh optimiser state)")
     p.add_argument("--checkpoint-every", type=int, default=50)

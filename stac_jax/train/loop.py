@@ -135,8 +135,9 @@ def init_params(cfg: ModelConfig, seed: int, pos_embed_std: float = _TOKEN_STD["
 
     Flax's own `init` compiles the whole forward (~1 min on 2 CPU cores even for the micro model); the rules
     here are the modules' defaults: Dense/Conv kernels LeCun normal (std 1/sqrt(fan_in)), biases 0, LayerNorm
-    scales 1 (the attention's q/k-norm scales `qk_norm`), LayerScale gammas `layer_scale` (0.01, VGGT's), learned tokens normal(std in `_TOKEN_STD`; the encoder's position table's
-    `pos_embed_std`, DINOv2's 0.02 by default, or a sin-cos `table`). Deterministic in `seed`.
+    scales 1 (the attention's q/k-norm scales `qk_norm`), LayerScale gammas `layer_scale` (0.01, VGGT's), learned
+    tokens normal(std in `_TOKEN_STD`; the encoder's position table's `pos_embed_std`, DINOv2's 0.02 by default, or
+    a sin-cos `table`). Deterministic in `seed`.
     """
     stds = {**_TOKEN_STD, "pos_embed": pos_embed_std}
     rng = np.random.default_rng([seed, 0x1417])
