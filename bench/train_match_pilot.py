@@ -204,6 +204,7 @@ def main():
     ap.add_argument("--layer-scale-init", type=float, default=0.01)
     ap.add_argument("--qk-norm-init", type=float, default=1.0)
     ap.add_argument("--flow-weight", type=float, default=0.0, help="also the flow loss (train/matching.flow_loss)")
+    ap.add_argument("--texture", default="periodic", choices=["periodic", "noise"])
     ap.add_argument("--heldout", type=int, default=48)
     ap.add_argument("--out", default="bench/out/train_match_pilot.json")
     ap.add_argument("--save", default=None, metavar="DIR", help="also save each run's params as DIR/weight-W")
@@ -211,7 +212,7 @@ def main():
                     help="no training: score this checkpoint (a --save output) under the given settings")
     args = ap.parse_args()
     data = DataConfig(frames=args.frames, height=args.res, width=args.res, max_step_deg=args.max_step_deg,
-                      matches=True)
+                      matches=True, texture=args.texture)
     heldout = [to_device(make_batch(data, i, Split.HELD_OUT)) for i in range(args.heldout)]
     base = const_baseline(np.stack([np.asarray(b.pose_enc[0]) for b in heldout]))
     result = {"args": vars(args), "constant_baseline_heldout": base,

@@ -465,3 +465,19 @@ def test_qk_norm_init_sets_only_the_attention_q_and_k_norm_scales():
         .qk_norm_init == 3.0
     with pytest.raises(ValueError, match="qk_norm_init must be a positive finite number, got -1.0"):
         dataclasses.replace(CFG, qk_norm_init=-1.0)
+
+
+def test_texture_reaches_the_data_from_the_cli_and_round_trips_the_run_config():
+    from stac_jax.eval.synthetic.scene import TexturePattern
+
+    cfg = config_from_args(build_parser().parse_args(["--out", "x", "--steps", "1", "--texture", "noise"]))
+    assert cfg.data.texture is TexturePattern.NOISE
+    saved = json.loads(json.dumps(cfg.to_dict()))  # what train_config.json holds
+    assert saved["data"]["texture"] == "noise" and TrainConfig.from_dict(saved) == cfg
+    old = CFG.to_dict()
+    del old["data"]["texture"]  # a run directory written before the option: the periodic texture
+    assert TrainConfig.from_dict(old).data.texture is TexturePattern.PERIODIC
+    assert config_from_args(build_parser().parse_args(["--out", "x", "--steps", "1"])).data.texture \
+        is TexturePattern.PERIODIC
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["--out", "x", "--steps", "1", "--texture", "marble"])

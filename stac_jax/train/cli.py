@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from stac_jax.eval.synthetic.scene import TexturePattern
 from stac_jax.train.data import SCALE_FROM, DataConfig
 from stac_jax.train.forward import METHODS
 from stac_jax.train.loop import DTYPES, TrainConfig, train
@@ -55,6 +56,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data-seed", type=int, default=0)
     p.add_argument("--max-step-deg", type=float, default=60.0,
                    help="largest camera step per frame of the synthetic paths (3-60 degrees, log-uniform from 3)")
+    p.add_argument("--texture", default="periodic", choices=[t.value for t in TexturePattern],
+                   help="the rooms' surfaces: periodic (checker + sinusoids) or noise (aperiodic value noise)")
     p.add_argument("--scale-from", default="first", choices=list(SCALE_FROM),
                    help="normalisation unit: mean point distance of the first frame (causal) or of all frames (VGGT)")
     p.add_argument("--init-seed", type=int, default=0)
@@ -81,7 +84,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
                        data=DataConfig(batch=args.batch, frames=args.frames, height=args.height, width=args.width,
                                        seed=args.data_seed, scale_from=args.scale_from,
                                        max_step_deg=args.max_step_deg, head_frames=args.head_frames,
-                                       matches=args.match_weight > 0 or args.flow_weight > 0),
+                                       matches=args.match_weight > 0 or args.flow_weight > 0,
+                                       texture=TexturePattern(args.texture)),
                        optim=OptimConfig(lr=args.lr, warmup_steps=args.warmup),
                        loss=LossConfig(camera_weight=args.camera_weight, focal_weight=args.focal_weight,
                                        match_weight=args.match_weight, match_layer=args.match_layer,

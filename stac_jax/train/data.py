@@ -21,6 +21,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from stac_jax.config import as_enum
+from stac_jax.eval.synthetic.scene import TexturePattern
 from stac_jax.eval.synthetic.training import HELD_OUT_START, Split, TrainSequence, make_sequence, split_seed
 from stac_jax.io import rotation_to_quaternion
 from stac_jax.train.matching import flow_targets, match_targets
@@ -56,8 +58,10 @@ class DataConfig:
     max_step_deg: float = 60.0  # camera steps per frame are 3–max degrees (synthetic.training.random_loop)
     head_frames: int = 0  # K > 0: supervise the DPT heads on K of the S frames (new ones each step); 0: all
     matches: bool = False  # also give each batch its patch correspondences (the match loss's targets)
+    texture: TexturePattern = TexturePattern.PERIODIC  # the rooms' surface pattern (synthetic.scene)
 
     def __post_init__(self):
+        object.__setattr__(self, "texture", as_enum(TexturePattern, self.texture))
         if self.scale_from not in SCALE_FROM:
             raise ValueError(f"scale_from must be one of {SCALE_FROM}, got {self.scale_from!r}")
         for name in ("batch", "frames", "height", "width"):
@@ -111,7 +115,7 @@ def make_batch(cfg: DataConfig, step: int, split: Split = Split.TRAIN) -> Batch:
     parts = []
     for slot in range(cfg.batch):
         seq = make_sequence(sequence_seed(cfg, step, slot, split), cfg.frames, cfg.height, cfg.width,
-                            cfg.max_step_deg)
+                            cfg.max_step_deg, cfg.texture)
         depth, pts, extr, scale = normalise(seq, cfg.scale_from)
         pose = extri_intri_to_pose_encoding(extr, seq.intrinsic, (cfg.height, cfg.width))
         match = match_targets(depth, pts, seq.valid, extr, seq.intrinsic, PATCH) if cfg.matches else None

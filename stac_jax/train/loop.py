@@ -116,6 +116,7 @@ class TrainConfig:
         d = dataclasses.asdict(self)
         d["size"] = self.size.value
         d["pos_embed_init"] = self.pos_embed_init.value
+        d["data"]["texture"] = self.data.texture.value
         return d
 
     @classmethod

@@ -114,3 +114,76 @@ def test_max_step_narrows_the_camera_steps_and_keeps_the_scene():
     assert make_sequence(0, 3, 14, 14, max_step_deg=60.0).extrinsic.tolist() == make_sequence(0, 3, 14, 14).extrinsic.tolist()
     with pytest.raises(ValueError, match="max_step_deg"):
         make_sequence(0, 3, 14, 14, max_step_deg=90.0)
+
+
+def _noise_reference(point, cell, key):
+    """One point's value noise the plain way: the 8 lattice corners, smoothstep weights, a weighted sum."""
+    from stac_jax.eval.synthetic.scene import lattice_hash
+
+    scaled = np.asarray(point, np.float32) / np.float32(cell)
+    base = np.floor(scaled)
+    frac = scaled - base
+    weight = frac * frac * (3 - 2 * frac)
+    total = 0.0
+    for dx in (0, 1):
+        for dy in (0, 1):
+            for dz in (0, 1):
+                corner = (base + np.array([dx, dy, dz])).astype(np.int64)[None]
+                w = [weight[a] if d else 1 - weight[a] for a, d in enumerate((dx, dy, dz))]
+                total += w[0] * w[1] * w[2] * float(lattice_hash(corner, key)[0])
+    return total
+
+
+def test_value_noise_equals_a_per_point_trilinear_blend_of_lattice_values():
+    from stac_jax.eval.synthetic.scene import value_noise
+
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(-4, 4, (40, 3))
+    for cell, key in ((0.8, 0), (0.05, 7)):
+        want = [_noise_reference(p, cell, key) for p in pts]
+        np.testing.assert_allclose(value_noise(pts, cell, key), want, rtol=1e-5, atol=1e-6)
+    lattice = np.array([[1.0, -2.0, 3.0], [0.0, 0.0, 0.0]]) * 0.1  # on lattice points it is the lattice value
+    from stac_jax.eval.synthetic.scene import lattice_hash
+
+    np.testing.assert_allclose(value_noise(lattice, 0.1, 3), lattice_hash(np.array([[1, -2, 3], [0, 0, 0]]), 3),
+                               atol=1e-6)
+    assert not np.allclose(value_noise(pts, 0.2, 1), value_noise(pts, 0.2, 2))  # the key changes the pattern
+
+
+def test_noise_texture_does_not_repeat_where_the_checker_does():
+    from stac_jax.eval.synthetic.scene import Texture, TexturePattern
+
+    # points on a wall and the same points shifted by two checker cells along it: the periodic pattern's
+    # checker repeats exactly there; the noise does not repeat at any of these shifts
+    rng = np.random.default_rng(1)
+    pts = np.stack([np.full(400, -1.9), rng.uniform(-1.5, 1.5, 400), rng.uniform(0.2, 2.2, 400)], axis=1)
+    surf = np.zeros(400, np.int32)
+    noise = Scene(SceneConfig(seed=5, room_half=(2.0, 2.0),
+                              texture=Texture(pattern=TexturePattern.NOISE, noise_seed=5)))
+    base = noise.shade(pts, surf)
+    assert base.std(axis=0).min() > 0.03  # varied over the wall
+    for shift in (0.05, 0.5, 2 * 0.25, 1.0, 2.0):
+        moved = noise.shade(pts + np.array([0.0, shift, 0.0]), surf)
+        assert np.abs(moved - base).mean() > 0.02, shift
+    np.testing.assert_array_equal(noise.shade(pts, surf), base)  # a function of the point: every view agrees
+    periodic = Scene(SceneConfig(seed=5, room_half=(2.0, 2.0), texture=Texture(checker=0.25, weights=(0.5, 0.5, 0, 0))))
+    np.testing.assert_allclose(periodic.shade(pts + np.array([0.0, 0.5, 0.0]), surf), periodic.shade(pts, surf))
+
+
+def test_noise_pattern_keeps_the_room_path_and_ground_truth_and_rejects_unknown_patterns():
+    from stac_jax.eval.synthetic.scene import Texture, TexturePattern
+
+    periodic, noise = make_sequence(9, 3, 28, 28), make_sequence(9, 3, 28, 28, pattern=TexturePattern.NOISE)
+    for name in ("depth", "world_points", "valid", "extrinsic", "intrinsic"):
+        np.testing.assert_array_equal(getattr(periodic, name), getattr(noise, name))
+    assert np.abs(periodic.images - noise.images).mean() > 0.05
+    np.testing.assert_array_equal(make_sequence(9, 3, 28, 28, pattern=TexturePattern.PERIODIC).images,
+                                  periodic.images)  # the default is the periodic texture, bit for bit
+    cfg = DataConfig(frames=2, height=28, width=28, texture="noise")
+    assert cfg.texture is TexturePattern.NOISE
+    np.testing.assert_array_equal(make_batch(cfg, 0).images[0], make_sequence(
+        sequence_seed(cfg, 0, 0), 2, 28, 28, pattern=TexturePattern.NOISE).images)
+    with pytest.raises(ValueError, match="TexturePattern 'marble'"):
+        DataConfig(texture="marble")
+    with pytest.raises(TypeError, match="TexturePattern"):
+        Texture(pattern="noise")

@@ -2,7 +2,8 @@
 
 The room is the box [−Lx, Lx] × [−Ly, Ly] × [0, Lz] seen from inside (z up); a few boxes rotated
 about z stand in its middle and against its walls. Colours are a function of the 3D hit point (a
-checker plus a sinusoid on a per-surface base colour), so all views agree on the texture.
+checker plus a sinusoid on a per-surface base colour, or an aperiodic multi-octave value noise), so all views
+agree on the texture.
 `Scene.render` returns RGB, z-depth, world points and surface ids; `Scene.surface_distance` gives
 the analytic distance of world points to the nearest surface, an independent check of any
 unprojection.
@@ -12,6 +13,7 @@ Shape letters: `H`, `W` rows/cols, `N` rays / points.
 from __future__ import annotations
 
 import dataclasses
+import enum
 
 import numpy as np
 
@@ -32,19 +34,80 @@ class Box:
         return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
+class TexturePattern(enum.Enum):
+    """What varies across a surface. PERIODIC: a checker and sinusoids, the same few cells repeated over every
+    wall, so a patch seldom tells where on the wall it is. NOISE: value noise of four octaves in brightness and
+    one in hue, nowhere repeated, so (as in real rooms) a patch's content says where it is."""
+
+    PERIODIC = "periodic"
+    NOISE = "noise"
+
+
+NOISE_CELLS = (0.8, 0.3, 0.12, 0.05)  # m: the brightness octaves' lattice spacings (NOISE)
+NOISE_HUE_CELLS = (0.4,)  # m: the hue octaves' spacings, one independent noise per colour channel
+
+
 @dataclasses.dataclass(frozen=True)
 class Texture:
-    """The procedural texture: a checker of `checker` m cells, a sinusoid of `wave` rad/m along a per-surface
-    direction and a fine sinusoid of `fine` rad/m per axis, mixed with `weights` (base, checker, wave, fine)."""
+    """The procedural texture. PERIODIC: a checker of `checker` m cells, a sinusoid of `wave` rad/m along a
+    per-surface direction and a fine sinusoid of `fine` rad/m per axis, mixed with `weights` (base, checker,
+    wave, fine). NOISE: multi-octave value noise keyed by `noise_seed` (`value_noise_texture`)."""
 
     checker: float = 0.25
     wave: float = 9.0
     fine: tuple[float, float, float] = (23.0, 17.0, 29.0)
     weights: tuple[float, float, float, float] = (0.45, 0.3, 0.15, 0.1)
+    pattern: TexturePattern = TexturePattern.PERIODIC
+    noise_seed: int = 0
 
     def __post_init__(self):
         if self.checker <= 0:
             raise ValueError(f"checker cell size must be > 0, got {self.checker}")
+        if not isinstance(self.pattern, TexturePattern):
+            raise TypeError(f"pattern must be a TexturePattern, got {self.pattern!r}")
+
+
+_TABLE_BITS = 18
+_LATTICE_VALUES = np.random.default_rng(0x7E47).random(1 << _TABLE_BITS, dtype=np.float32)  # fixed forever
+_PRIMES = (np.int64(73856093), np.int64(19349663), np.int64(83492791), np.int64(2654435761))
+
+
+def lattice_hash(cells: np.ndarray, key: int) -> np.ndarray:
+    """A uniform [0, 1) value per integer lattice point [..., 3] (int64) and `key`: the spatial hash of Teschner
+    et al. (xor of coordinate × prime) into a fixed table of 2^18 random values, so equal points give equal
+    values in every view and nearby points are unrelated."""
+    index = (cells[..., 0] * _PRIMES[0]) ^ (cells[..., 1] * _PRIMES[1]) ^ (cells[..., 2] * _PRIMES[2])
+    index ^= np.int64(key) * _PRIMES[3]
+    return _LATTICE_VALUES[index & ((1 << _TABLE_BITS) - 1)]
+
+
+_CORNERS = np.stack(np.meshgrid([0, 1], [0, 1], [0, 1], indexing="ij"), axis=-1).reshape(8, 1, 3)  # [x, y, z]
+
+
+def value_noise(points: np.ndarray, cell: float, key: int) -> np.ndarray:
+    """Smooth aperiodic noise in [0, 1] [N] (float32) at world points [N, 3]: lattice values every `cell` m,
+    blended trilinearly with a smoothstep (continuous, so a surface looks the same from any viewpoint)."""
+    scaled = (points / cell).astype(np.float32)
+    base = np.floor(scaled)
+    frac = scaled - base
+    weight = frac * frac * (np.float32(3.0) - np.float32(2.0) * frac)  # [N, 3] smoothstep
+    values = lattice_hash(base.astype(np.int64)[None] + _CORNERS, key).reshape(2, 2, 2, len(points))  # [x,y,z,N]
+    for axis in range(3):  # lerp away the leading (x, then y, then z) corner axis
+        values = values[0] + (values[1] - values[0]) * weight[:, axis]
+    return values
+
+
+def value_noise_texture(points: np.ndarray, base_colour: np.ndarray, noise_seed: int) -> np.ndarray:
+    """NOISE colour [N, 3] in [0, 1]: the base colour [N, 3] times a brightness of four octaves (amplitudes
+    halving from 0.8 m to 5 cm) times a per-channel hue (`NOISE_HUE_CELLS`)."""
+    amplitudes = 0.5 ** np.arange(len(NOISE_CELLS))
+    amplitudes = amplitudes / amplitudes.sum()
+    brightness = sum(a * value_noise(points, cell, noise_seed * 64 + k)
+                     for k, (a, cell) in enumerate(zip(amplitudes, NOISE_CELLS)))
+    hue = np.stack([sum(value_noise(points, cell, noise_seed * 64 + 16 + 4 * channel + k)
+                        for k, cell in enumerate(NOISE_HUE_CELLS)) / len(NOISE_HUE_CELLS)
+                    for channel in range(3)], axis=1)
+    return np.clip(base_colour * (0.15 + 1.3 * brightness)[:, None] * (0.55 + 0.9 * hue), 0.0, 1.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -149,6 +212,8 @@ class Scene:
     def shade(self, points: np.ndarray, surface: np.ndarray) -> np.ndarray:
         """Texture colour [N, 3] in [0, 1] of surface points [N, 3]."""
         tex = self.config.texture
+        if tex.pattern is TexturePattern.NOISE:
+            return value_noise_texture(points, self.colours[surface], tex.noise_seed)
         q = np.floor((points + 0.1) / tex.checker).astype(np.int64)  # offset: walls sit off the edges
         checker = (q.sum(axis=1) & 1).astype(np.float64)
         wave = 0.5 + 0.5 * np.sin(np.einsum("ni,ni->n", points, self._pattern_dirs[surface]) * tex.wave)

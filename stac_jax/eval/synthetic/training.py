@@ -17,7 +17,7 @@ import enum
 import numpy as np
 
 from stac_jax.eval.geometry import look_at
-from stac_jax.eval.synthetic.scene import Scene, SceneConfig, Texture
+from stac_jax.eval.synthetic.scene import Scene, SceneConfig, Texture, TexturePattern
 
 HELD_OUT_START = 1_000_000  # seeds [0, HELD_OUT_START) train, [HELD_OUT_START, 2**31) held out
 _MAX_TRIES = 32  # camera paths drawn until every camera sits in free space
@@ -54,11 +54,14 @@ class TrainSequence:
     intrinsic: np.ndarray  # [S, 3, 3]
 
 
-def random_scene_config(rng: np.random.Generator, seed: int) -> SceneConfig:
-    """Room 4–8 m × 3.6–7 m × 2.4–3.4 m, 1–4 centre and 2–6 wall boxes, a random texture."""
+def random_scene_config(rng: np.random.Generator, seed: int,
+                        pattern: TexturePattern = TexturePattern.PERIODIC) -> SceneConfig:
+    """Room 4–8 m × 3.6–7 m × 2.4–3.4 m, 1–4 centre and 2–6 wall boxes, a random texture of `pattern` (the
+    same draws for either pattern, so PERIODIC is the original scene bit for bit; NOISE is keyed by `seed`)."""
     texture = Texture(checker=float(rng.uniform(0.12, 0.5)), wave=float(rng.uniform(4.0, 14.0)),
                       fine=tuple(float(f) for f in rng.uniform(10.0, 35.0, 3)),
-                      weights=tuple(float(w) for w in rng.dirichlet([4.0, 3.0, 1.5, 1.0]) * 1.05))
+                      weights=tuple(float(w) for w in rng.dirichlet([4.0, 3.0, 1.5, 1.0]) * 1.05),
+                      pattern=pattern, noise_seed=seed)
     return SceneConfig(room_half=(float(rng.uniform(2.0, 4.0)), float(rng.uniform(1.8, 3.5))),
                        room_height=float(rng.uniform(2.4, 3.4)), num_centre_boxes=int(rng.integers(1, 5)),
                        num_wall_boxes=int(rng.integers(2, 7)), seed=seed, texture=texture)
@@ -107,15 +110,17 @@ def photometric_jitter(rng: np.random.Generator, images: np.ndarray) -> np.ndarr
     return np.clip(out, 0.0, 1.0).astype(np.float32)
 
 
-def make_sequence(seed: int, frames: int, height: int, width: int, max_step_deg: float = 60.0) -> TrainSequence:
-    """Render the randomised sequence of `seed` (deterministic); `max_step_deg`: see `random_loop`."""
+def make_sequence(seed: int, frames: int, height: int, width: int, max_step_deg: float = 60.0,
+                  pattern: TexturePattern = TexturePattern.PERIODIC) -> TrainSequence:
+    """Render the randomised sequence of `seed` (deterministic); `max_step_deg`: see `random_loop`; `pattern`:
+    the surfaces' texture (`TexturePattern`; the room, boxes, path and jitter are the same for either)."""
     split_of(seed)
     if not 3.0 <= max_step_deg <= 60.0:
         raise ValueError(f"max_step_deg must be in [3, 60], got {max_step_deg}")
     if frames < 1 or height < 1 or width < 1:
         raise ValueError(f"frames, height and width must be >= 1, got {frames}, {height}, {width}")
     rng = np.random.default_rng([seed, 0x5EC])
-    config = random_scene_config(rng, seed)
+    config = random_scene_config(rng, seed, pattern)
     scene = Scene(config)
     for _ in range(_MAX_TRIES):
         c2w = random_loop(rng, config, frames, max_step_deg)
