@@ -200,6 +200,7 @@ def main():
     ap.add_argument("--pos-embed-std", type=float, default=0.02)
     ap.add_argument("--pos-embed-init", default="normal", choices=["normal", "sincos"])
     ap.add_argument("--moved-only", action="store_true", help="the match loss on moved patches only")
+    ap.add_argument("--contrast-weight", type=float, default=0.0, help="also the contrastive loss (matching)")
     ap.add_argument("--radius", type=int, default=0, help="the match softmax within this many patches (0: all)")
     ap.add_argument("--layer-scale-init", type=float, default=0.01)
     ap.add_argument("--qk-norm-init", type=float, default=1.0)
@@ -223,7 +224,7 @@ def main():
     for weight in args.weights:
         cfg = TrainConfig(size=ModelSize(args.size), data=data, steps=args.steps,
                           loss=LossConfig(match_weight=weight, match_layer=args.layer, match_moved_only=args.moved_only,
-                                          match_radius=args.radius, flow_weight=args.flow_weight,
+                                          match_radius=args.radius, contrast_weight=args.contrast_weight, flow_weight=args.flow_weight,
                                           focal_weight=args.focal_weight, camera_weight=args.camera_weight),
                           optim=OptimConfig(lr=args.lr, warmup_steps=50), pos_embed_std=args.pos_embed_std,
                           pos_embed_init=args.pos_embed_init, layer_scale_init=args.layer_scale_init,
@@ -241,8 +242,8 @@ def main():
         for i in range(args.steps):
             params, opt, m = step(params, opt, to_device(make_batch(data, i)))
             log.append({k: float(m[k]) for k in ("camera_T", "camera_R", "depth_reg")} |
-                       ({"match_hit": float(m["match_hit"]), "flow_mse": float(m["flow_mse"])}
-                        if weight > 0 or args.flow_weight > 0 else {}))
+                       ({"match_hit": float(m["match_hit"]), "flow_mse": float(m["flow_mse"]),
+                         "contrast_hit": float(m["contrast_hit"])} if cfg.loss.uses_matches else {}))
             if (i + 1) % 250 == 0:
                 tail = {k: round(float(np.median([r[k] for r in log[-250:]])), 4) for k in log[-1]}
                 print(f"weight {weight} step {i + 1} {tail} {time.perf_counter() - start:.0f} s", flush=True)

@@ -16,7 +16,7 @@ from stac_jax.train.data import DataConfig, make_batch, normalise, to_device
 from stac_jax.train.forward import causal_forward
 from stac_jax.train.loop import TrainConfig, fresh_state, init_params, train_step_for
 from stac_jax.train.losses import LossConfig
-from stac_jax.train.matching import flow_loss, global_projections, match_loss, match_targets, patch_index
+from stac_jax.train.matching import contrast_loss, flow_loss, global_projections, match_loss, match_targets, patch_index
 from stac_jax.train.sizes import ModelSize, model_config
 from stac_jax.eval.synthetic.training import make_sequence
 
@@ -156,3 +156,43 @@ def test_flow_targets_and_flow_loss_against_plain_loops():
     expect = np.mean(np.sum((got - flow) ** 2, axis=-1)[has])
     assert float(flow_loss(jnp.asarray(tokens), jnp.asarray(batch.flow), jnp.asarray(batch.flow_valid), MICRO)) \
         == pytest.approx(expect, rel=1e-5)
+
+
+def test_contrast_loss_is_a_plain_cosine_softmax_and_a_step_lowers_it():
+    params = init_params(MICRO, 4)
+    batch = to_device(make_batch(DATA, 3))
+    out = causal_forward(CausalVGGT(MICRO, attention=AttentionImpl.XLA_DENSE), params, batch.images, 1,
+                         return_layers=True)
+    layer, tau = 1, 0.2
+    tokens = np.asarray(out.layers[layer][0, :, MICRO.patch_start_idx:, : MICRO.embed_dim], np.float64)
+    z = tokens.reshape(-1, MICRO.embed_dim)
+    z = z - z.mean(axis=1, keepdims=True)
+    z /= np.linalg.norm(z, axis=1, keepdims=True)
+    t, m = np.asarray(batch.matches[0]), z.shape[0] // S
+    losses, hits = [], []
+    for a in range(len(z)):
+        if not t[a].any():
+            continue
+        keys = np.arange((a // m) * m)
+        logits = z[keys] @ z[a] / tau
+        prob = np.exp(logits - logits.max()) / np.exp(logits - logits.max()).sum()
+        losses.append(-np.log(prob[t[a, keys]].sum()))
+        hits.append(t[a, keys[np.argmax(logits)]])
+    ce, hit = contrast_loss(out.layers[layer], batch.matches, MICRO, tau)
+    assert float(ce) == pytest.approx(np.mean(losses), rel=1e-4)
+    assert float(hit) == pytest.approx(np.mean(hits))
+    cfg = TrainConfig(size=ModelSize.MICRO, data=DATA, steps=10,
+                      loss=LossConfig(contrast_weight=1.0, match_layer=layer, camera_weight=0.0, depth_weight=0.0,
+                                      point_weight=0.0))
+    _, step = train_step_for(cfg)
+    state = fresh_state(cfg)
+    history = []
+    for _ in range(6):
+        *state, metrics = step(*state, batch)
+        history.append(float(metrics["contrast_ce"]))
+    assert history[-1] < history[0] - 0.05, history
+    with pytest.raises(ValueError, match="contrast_temperature must be a positive finite number"):
+        LossConfig(contrast_weight=1.0, contrast_temperature=0.0)
+    with pytest.raises(ValueError, match="need data.matches=True"):
+        TrainConfig(size=ModelSize.MICRO, data=dataclasses.replace(DATA, matches=False),
+                    loss=LossConfig(contrast_weight=1.0))

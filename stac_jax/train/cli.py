@@ -51,6 +51,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--match-head", type=int, default=0, help="the head of that layer")
     p.add_argument("--match-moved-only", action="store_true",
                    help="the match loss counts only patches whose match moved off their grid position")
+    p.add_argument("--contrast-weight", type=float, default=0.0,
+                   help="a contrastive loss between the true correspondences' tokens at the match layer's input")
+    p.add_argument("--contrast-temperature", type=float, default=0.1)
     p.add_argument("--match-radius", type=int, default=0,
                    help="> 0: the match softmax runs over earlier patches within this many patches of the query's")
     p.add_argument("--data-seed", type=int, default=0)
@@ -91,7 +94,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
                                        match_weight=args.match_weight, match_layer=args.match_layer,
                                        flow_weight=args.flow_weight,
                                        match_head=args.match_head, match_moved_only=args.match_moved_only,
-                                       match_radius=args.match_radius),
+                                       match_radius=args.match_radius, contrast_weight=args.contrast_weight,
+                                       contrast_temperature=args.contrast_temperature),
                        steps=args.steps, chunk=args.chunk, dtype=args.dtype, remat=args.remat, forward=args.forward,
                        init_seed=args.init_seed, init_from=args.init_from, pos_embed_std=args.pos_embed_std,
                        pos_embed_init=args.pos_embed_init, layer_scale_init=args.layer_scale_init,

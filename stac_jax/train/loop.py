@@ -33,7 +33,7 @@ from stac_jax.model.vggt import CausalVGGT
 from stac_jax.train.data import Batch, DataConfig, make_batch, to_device
 from stac_jax.train.forward import METHODS, causal_forward
 from stac_jax.train.losses import LossConfig, total_loss
-from stac_jax.train.matching import flow_loss, match_loss
+from stac_jax.train.matching import contrast_loss, flow_loss, match_loss
 from stac_jax.train.optim import OptimConfig, make_optimizer, schedule
 from stac_jax.train.sizes import ModelSize, model_config
 
@@ -98,10 +98,10 @@ class TrainConfig:
             raise ValueError("remat applies to the scan forward only (forward='scan')")
         if self.data.head_frames not in (0, self.data.frames) and self.forward != "masked":
             raise ValueError("head_frames applies to the masked forward only (forward='masked')")
-        if self.loss.match_weight > 0 or self.loss.flow_weight > 0:
+        if self.loss.uses_matches:
             model = self.model
             if not self.data.matches or self.forward != "masked":
-                raise ValueError("the match and flow losses need data.matches=True and the masked forward")
+                raise ValueError("the match, flow and contrast losses need data.matches=True and the masked forward")
             if not (0 <= self.loss.match_layer < model.depth and 0 <= self.loss.match_head < model.num_heads):
                 raise ValueError(f"match_layer must be in [0, {model.depth}) and match_head in "
                                  f"[0, {model.num_heads}), got {self.loss.match_layer}, {self.loss.match_head}")
@@ -201,7 +201,7 @@ def make_train_step(cfg: TrainConfig, optimizer):
     """jitted (params, opt_state, batch) -> (params, opt_state, metrics); params and state donated."""
     model = CausalVGGT(cfg.model, DTYPES[cfg.dtype], attention=AttentionImpl.XLA_DENSE)  # differentiable
 
-    matching = cfg.loss.match_weight > 0 or cfg.loss.flow_weight > 0
+    matching = cfg.loss.uses_matches
 
     def loss_fn(params, batch: Batch):
         out = causal_forward(model, params, batch.images, cfg.chunk, cfg.remat, cfg.forward, batch.head_frames,
@@ -213,7 +213,8 @@ def make_train_step(cfg: TrainConfig, optimizer):
             match = match_loss(params, cfg.model, layer, cfg.loss.match_head, out.layers[layer], out.agg_k[layer],
                                batch.matches, grid, cfg.loss.match_moved_only,
                                cfg.loss.match_radius)
-            match = (*match, flow_loss(out.layers[layer], batch.flow, batch.flow_valid, cfg.model))
+            match = (*match, flow_loss(out.layers[layer], batch.flow, batch.flow_valid, cfg.model),
+                     *contrast_loss(out.layers[layer], batch.matches, cfg.model, cfg.loss.contrast_temperature))
         return total_loss(out, batch, cfg.loss, match)
 
     def step(params, opt_state, batch: Batch):

@@ -46,12 +46,22 @@ class LossConfig:
     match_moved_only: bool = False  # only patches whose match moved off their grid position count (matching.moved)
     match_radius: int = 0  # > 0: the match softmax over earlier keys within this many patches (matching.near)
     flow_weight: float = 0.0  # weight of the flow loss on that layer's output (train/matching.flow_loss); 0: off
+    contrast_weight: float = 0.0  # weight of the contrastive loss on that layer's input tokens (matching.contrast_loss)
+    contrast_temperature: float = 0.1
+
+    @property
+    def uses_matches(self) -> bool:
+        """Whether a correspondence term (match, flow or contrast) is on: the batches then need `matches`."""
+        return self.match_weight > 0 or self.flow_weight > 0 or self.contrast_weight > 0
 
     def __post_init__(self):
-        for name in ("camera_weight", "depth_weight", "point_weight", "focal_weight", "match_weight", "flow_weight"):
+        for name in ("camera_weight", "depth_weight", "point_weight", "focal_weight", "match_weight", "flow_weight",
+                     "contrast_weight"):
             value = getattr(self, name)
             if not (value >= 0.0 and value < float("inf")):
                 raise ValueError(f"loss {name} must be a finite number >= 0, got {value}")
+        if not 0.0 < self.contrast_temperature < float("inf"):
+            raise ValueError(f"loss contrast_temperature must be a positive finite number, got {self.contrast_temperature}")
         if self.match_radius < 0:
             raise ValueError(f"loss match_radius must be >= 0, got {self.match_radius}")
 
@@ -116,8 +126,9 @@ def camera_loss(pose_iters, gt_pose, cfg: LossConfig) -> dict:
 
 
 def total_loss(out, batch, cfg: LossConfig, match=None) -> tuple[jnp.ndarray, dict]:
-    """out: SequenceOut; batch: Batch arrays (jnp); match: (loss, hit rate) of `matching.match_loss` and
-    `matching.flow_loss` when `cfg.match_weight` or `cfg.flow_weight` > 0. -> (objective, named scalars)."""
+    """out: SequenceOut; batch: Batch arrays (jnp); match: (loss, hit rate) of `matching.match_loss`,
+    `matching.flow_loss` and (loss, hit rate) of `matching.contrast_loss`, when `cfg.uses_matches`.
+    -> (objective, named scalars)."""
     depth, points, valid = batch.depth, batch.world_points, batch.valid
     if batch.head_frames is not None:  # the heads ran on these K frames only
         depth, points, valid = (jnp.take(x, batch.head_frames, axis=1) for x in (depth, points, valid))
@@ -133,9 +144,10 @@ def total_loss(out, batch, cfg: LossConfig, match=None) -> tuple[jnp.ndarray, di
                  + cfg.depth_weight * (dep["conf"] + dep["reg"] + dep["grad"])
                  + cfg.point_weight * (pts["conf"] + pts["reg"] + pts["grad"]))
     extra = {}
-    if cfg.match_weight > 0 or cfg.flow_weight > 0:
-        objective = objective + cfg.match_weight * match[0] + cfg.flow_weight * match[2]
-        extra = {"match_ce": match[0], "match_hit": match[1], "flow_mse": match[2]}
+    if cfg.uses_matches:
+        objective = objective + cfg.match_weight * match[0] + cfg.flow_weight * match[2] + cfg.contrast_weight * match[3]
+        extra = {"match_ce": match[0], "match_hit": match[1], "flow_mse": match[2], "contrast_ce": match[3],
+                 "contrast_hit": match[4]}
     parts = {"objective": objective, **extra, **{f"depth_{k}": v for k, v in dep.items()},
              **{f"point_{k}": v for k, v in pts.items()}, **{f"camera_{k}": v for k, v in cam.items()},
              "max_conf": jnp.maximum(jnp.max(out.depth_conf), jnp.max(out.world_points_conf))}  # drift watch

@@ -9,7 +9,8 @@ cross-entropy of the head's attention restricted to earlier frames' patches agai
     −log Σ_{b ∈ M(a)} softmax_b(q_a · k_b / √D)      over patches a with M(a) ≠ ∅,
 
 so the head's output at a is (mostly) the value of the matching tokens: what a relative pose can be read from.
-No model or parameter change: the queries are recomputed from the layer's input (`ModelOut.layers`, the frame
+`contrast_loss` is the same cross-entropy on the cosine of the tokens themselves (the layer's input), a matcher
+with no attention, RoPE or parameter of its own. No model or parameter change: the queries are recomputed from the layer's input (`ModelOut.layers`, the frame
 block's output) with the layer's own params, the keys are the model's (`ModelOut.agg_k`, post-norm, post-RoPE);
 `tests/test_train_matching.py` checks the recomputed keys equal the model's.
 
@@ -70,6 +71,28 @@ def flow_targets(matches: np.ndarray, frames: int, grid: tuple[int, int]) -> tup
             flow[a] = (there // grid[1] - here // grid[1], there % grid[1] - here % grid[1])
             has[a] = True
     return flow, has
+
+
+def contrast_loss(layer_tokens, targets, cfg: ModelConfig, temperature: float):
+    """A contrastive correspondence loss on the patch tokens themselves (no attention, no RoPE, no parameter):
+    layer_tokens [B, S, P, 2C] (the first C channels: a layer's frame-block output, the global attention's input),
+    targets [B, S·M, S·M] -> (loss, hit rate): for each patch with a match, the cross-entropy of the softmax over
+    the earlier frames' patches of cos(z_a, z_b) / temperature against its matches (z: the centred, unit-norm
+    token), and how often its most similar earlier patch is a match."""
+    b, s, p, _ = layer_tokens.shape
+    z = layer_tokens[:, :, cfg.patch_start_idx:, : cfg.embed_dim].reshape(b, s * (p - cfg.patch_start_idx), -1)
+    z = z - jnp.mean(z, axis=-1, keepdims=True)
+    z = z * jax.lax.rsqrt(jnp.sum(jnp.square(z), axis=-1, keepdims=True) + 1e-12)
+    logits = jnp.einsum("bqc,bkc->bqk", z, z) / temperature  # [B, S·M, S·M]
+    frame = np.repeat(np.arange(s), p - cfg.patch_start_idx)
+    earlier = jnp.asarray(frame[None, :] < frame[:, None])
+    has = jnp.any(targets, axis=-1)
+    log_all = jax.nn.logsumexp(jnp.where(earlier, logits, -jnp.inf), axis=-1)
+    log_match = jax.nn.logsumexp(jnp.where(targets, logits, -jnp.inf), axis=-1)
+    count = jnp.maximum(jnp.sum(has), 1)
+    best = jnp.argmax(jnp.where(earlier, logits, -jnp.inf), axis=-1)
+    hit = jnp.take_along_axis(targets, best[..., None], axis=-1)[..., 0] & has
+    return jnp.sum(jnp.where(has, log_all - jnp.where(has, log_match, 0.0), 0.0)) / count, jnp.sum(hit) / count
 
 
 def flow_loss(layer_tokens, flow, has, cfg: ModelConfig):
