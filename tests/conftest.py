@@ -1,11 +1,8 @@
-"""Shared test set-up: fast CPU compiles, a per-run persistent compilation cache, converted fixture checkpoints."""
+"""Shared test set-up: fast CPU compiles, an opt-in persistent compilation cache, converted fixture checkpoints."""
 from __future__ import annotations
 
-import atexit
 import os
 import pathlib
-import shutil
-import tempfile
 
 import jax
 
@@ -13,14 +10,13 @@ import jax
 # the JAX line CI pins (0.10.x). Only set on CPU-only JAX 0.10 so newer JAX (GPU machine) never sees the flag.
 if jax.__version__.startswith("0.10.") and "XLA_FLAGS" not in os.environ:
     os.environ["XLA_FLAGS"] = "--xla_cpu_use_thunk_runtime=false"
-# A persistent compilation cache for this test run only (a fresh directory, removed at exit; subprocess tests get
-# it through the variable), unless STAC_JAX_TEST_CACHE names one to share between runs. A cache shared with other
-# runs once handed this suite entries that jaxlib hung or aborted on while deserialising (docs/TRAINING.md).
-if not os.environ.get("STAC_JAX_TEST_CACHE"):
-    os.environ["STAC_JAX_TEST_CACHE"] = tempfile.mkdtemp(prefix="stac_jax_jit_cache-")
-    atexit.register(shutil.rmtree, os.environ["STAC_JAX_TEST_CACHE"], ignore_errors=True)
-jax.config.update("jax_compilation_cache_dir", os.environ["STAC_JAX_TEST_CACHE"])
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+# No persistent compilation cache unless STAC_JAX_TEST_CACHE names a directory for one. With it, jaxlib once
+# threw from executable.serialize() while writing a train step's entry late in the suite, and the C++ unwind
+# faulted into pycolmap's glog failure handler, which deadlocked (py-spy: _Unwind_Find_FDE -> backtrace ->
+# pthread_mutex_lock); twice before it hung in deserialize or aborted. Without the cache nothing is serialised.
+if os.environ.get("STAC_JAX_TEST_CACHE"):
+    jax.config.update("jax_compilation_cache_dir", os.environ["STAC_JAX_TEST_CACHE"])
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
