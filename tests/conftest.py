@@ -10,10 +10,8 @@ import jax
 # the JAX line CI pins (0.10.x). Only set on CPU-only JAX 0.10 so newer JAX (GPU machine) never sees the flag.
 if jax.__version__.startswith("0.10.") and "XLA_FLAGS" not in os.environ:
     os.environ["XLA_FLAGS"] = "--xla_cpu_use_thunk_runtime=false"
-# No persistent compilation cache unless STAC_JAX_TEST_CACHE names a directory for one. With it, jaxlib once
-# threw from executable.serialize() while writing a train step's entry late in the suite, and the C++ unwind
-# faulted into pycolmap's glog failure handler, which deadlocked (py-spy: _Unwind_Find_FDE -> backtrace ->
-# pthread_mutex_lock); twice before it hung in deserialize or aborted. Without the cache nothing is serialised.
+# A persistent compilation cache only where STAC_JAX_TEST_CACHE names a directory for one (a cache shared with
+# other runs once served entries from other flags and code).
 if os.environ.get("STAC_JAX_TEST_CACHE"):
     jax.config.update("jax_compilation_cache_dir", os.environ["STAC_JAX_TEST_CACHE"])
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
@@ -24,6 +22,15 @@ import pytest  # noqa: E402
 FIXTURES = pathlib.Path(__file__).parent / "fixtures"
 S3R = FIXTURES / "stream3r_tiny"
 SVGGT = FIXTURES / "streamvggt_tiny"
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _free_compiled_code():
+    """Drop every compiled executable after each test module. XLA:CPU maps each kernel's code and data as their
+    own pages, and a whole suite's worth of live executables passed vm.max_map_count (65530): LLVM's section
+    allocator then hit report_fatal_error -> abort, or deadlocked in pycolmap's fault handler (py-spy, gdb)."""
+    yield
+    jax.clear_caches()
 
 
 def _convert(tmp_path_factory, src, model, meta, name):
