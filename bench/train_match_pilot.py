@@ -9,7 +9,7 @@ iteration (translation T, rotation R, FoV) against the best image-blind constant
 predicted translation across sequences, and the supervised head's match hit rate (its best earlier key is a true
 correspondence). A model that reads pose scores below the constants. The flow probes ask whether the features
 hold what a pose is read from: a ridge probe (fit on half the held-out patches, R² on the other half) from a
-patch token's features, after the supervised layer and after the last layer, to its true flow to the previous
+patch token's features, after the supervised layer, the flow loss's layer and the last layer, to its true flow to the previous
 frame (in patches). What the head matches: over the patches with a match in the previous frame, its hit rate
 there against the same grid position's (attention by position alone), and on the patches that moved, against two
 matchers that learn nothing (the cosine of its input tokens, the raw pixels' cross-correlation); and how much
@@ -149,14 +149,15 @@ def evaluate(cfg: TrainConfig, params, batches) -> dict:
         tokens = tokens - jnp.mean(tokens, axis=-1, keepdims=True)
         tokens = (tokens / jnp.linalg.norm(tokens, axis=-1, keepdims=True)).reshape(-1, tokens.shape[-1])
         cosine = previous_frame_hits(tokens @ tokens.T, batch.matches[0], cfg.data.frames, grid)
-        return ((cam["T"], cam["R"], cam["FL"], ce, hit, mass, top), out.pose_enc, out.layers[layer], out.layers[-1],
+        return ((cam["T"], cam["R"], cam["FL"], ce, hit, mass, top), out.pose_enc, out.layers[layer],
+                out.layers[cfg.loss.flow_at], out.layers[-1],
                 attended_flow(logits[0], cfg.data.frames, grid), previous_frame_hits(logits[0], batch.matches[0],
                                                                              cfg.data.frames, grid), cosine)
 
-    rows, poses, probe, attended = [], [], {"match_layer": ([], []), "last_layer": ([], [])}, ([], [], [])
+    rows, poses, probe, attended = [], [], {"match_layer": ([], []), "flow_layer": ([], []), "last_layer": ([], [])}, ([], [], [])
     prev_hits, cosine_hits = [], []
     for batch in batches:
-        scores, pose, here, last, seen, hits, cosine = run(params, batch)
+        scores, pose, here, flow_here, last, seen, hits, cosine = run(params, batch)
         prev_hits.append(np.asarray(hits))
         cosine_hits.append(np.asarray(cosine))
         rows.append([float(x) for x in scores])
@@ -168,7 +169,7 @@ def evaluate(cfg: TrainConfig, params, batches) -> dict:
         attended[1].append(np.asarray(hard)[which])
         attended[2].append(flow)
         m = grid[0] * grid[1]
-        for name, tokens in (("match_layer", here), ("last_layer", last)):
+        for name, tokens in (("match_layer", here), ("flow_layer", flow_here), ("last_layer", last)):
             tok = np.asarray(tokens[0])[:, cfg.model.patch_start_idx:].reshape(cfg.data.frames * m, -1)
             probe[name][0].append(tok[which])
             probe[name][1].append(flow)
@@ -205,6 +206,7 @@ def main():
     ap.add_argument("--layer-scale-init", type=float, default=0.01)
     ap.add_argument("--qk-norm-init", type=float, default=1.0)
     ap.add_argument("--flow-weight", type=float, default=0.0, help="also the flow loss (train/matching.flow_loss)")
+    ap.add_argument("--flow-layer", type=int, default=-1, help="the layer the flow loss reads (-1: --layer)")
     ap.add_argument("--texture", default="periodic", choices=["periodic", "noise"])
     ap.add_argument("--heldout", type=int, default=48)
     ap.add_argument("--out", default="bench/out/train_match_pilot.json")
@@ -225,6 +227,7 @@ def main():
         cfg = TrainConfig(size=ModelSize(args.size), data=data, steps=args.steps,
                           loss=LossConfig(match_weight=weight, match_layer=args.layer, match_moved_only=args.moved_only,
                                           match_radius=args.radius, contrast_weight=args.contrast_weight, flow_weight=args.flow_weight,
+                                          flow_layer=args.flow_layer,
                                           focal_weight=args.focal_weight, camera_weight=args.camera_weight),
                           optim=OptimConfig(lr=args.lr, warmup_steps=50), pos_embed_std=args.pos_embed_std,
                           pos_embed_init=args.pos_embed_init, layer_scale_init=args.layer_scale_init,

@@ -340,6 +340,11 @@ def test_command_line_loss_weights_reach_the_config(tmp_path, capsys):
         == "sincos"
     assert cli_main(base + ["--match-weight", "1", "--match-layer", "9"]) == 2
     assert "match_layer must be in [0, 6)" in capsys.readouterr().err
+    cfg = config_from_args(build_parser().parse_args(base + ["--flow-weight", "1", "--flow-layer", "2"]))
+    assert (cfg.loss.flow_weight, cfg.loss.flow_at, cfg.data.matches) == (1.0, 2, True)
+    assert config_from_args(build_parser().parse_args(base + ["--contrast-weight", "1"])).data.matches
+    assert cli_main(base + ["--flow-weight", "1", "--flow-layer", "6"]) == 2
+    assert "flow_layer must be in [0, 6) or -1, got 6" in capsys.readouterr().err
 
 
 

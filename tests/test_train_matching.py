@@ -158,6 +158,25 @@ def test_flow_targets_and_flow_loss_against_plain_loops():
         == pytest.approx(expect, rel=1e-5)
 
 
+def test_the_flow_loss_reads_the_layer_it_is_given():
+    batch = to_device(make_batch(DATA, 5))
+    cfg = TrainConfig(size=ModelSize.MICRO, data=DATA, steps=10,
+                      loss=LossConfig(flow_weight=1.0, match_layer=0, flow_layer=1))
+    assert cfg.loss.flow_at == 1 and LossConfig(match_layer=1).flow_at == 1
+    params, opt = fresh_state(cfg)
+    out = causal_forward(CausalVGGT(MICRO, attention=AttentionImpl.XLA_DENSE), params, batch.images, 1,
+                         return_layers=True)
+    want = [float(flow_loss(out.layers[layer], batch.flow, batch.flow_valid, MICRO)) for layer in (0, 1)]
+    assert abs(want[0] - want[1]) > 1e-3  # the two layers' losses differ, so the check below can tell them apart
+    _, step = train_step_for(cfg)
+    _, _, metrics = step(params, opt, batch)
+    assert float(metrics["flow_mse"]) == pytest.approx(want[1], rel=1e-5)
+    with pytest.raises(ValueError, match=r"flow_layer must be in \[0, 2\) or -1, got 2"):
+        TrainConfig(size=ModelSize.MICRO, data=DATA, loss=LossConfig(flow_weight=1.0, flow_layer=2))
+    with pytest.raises(ValueError, match="flow_layer must be a layer index or -1"):
+        LossConfig(flow_layer=-2)
+
+
 def test_contrast_loss_is_a_plain_cosine_softmax_and_a_step_lowers_it():
     params = init_params(MICRO, 4)
     batch = to_device(make_batch(DATA, 3))

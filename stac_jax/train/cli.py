@@ -48,6 +48,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--flow-weight", type=float, default=0.0,
                    help="weight of the flow loss: two channels of that layer's output = each patch's true flow")
     p.add_argument("--match-layer", type=int, default=0, help="the aggregator layer the match loss supervises")
+    p.add_argument("--flow-layer", type=int, default=-1,
+                   help="the aggregator layer whose output the flow loss reads (-1: the match layer)")
     p.add_argument("--match-head", type=int, default=0, help="the head of that layer")
     p.add_argument("--match-moved-only", action="store_true",
                    help="the match loss counts only patches whose match moved off their grid position")
@@ -83,19 +85,19 @@ def build_parser() -> argparse.ArgumentParser:
 
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
     """The run's TrainConfig from the parsed command line (ValueError on an invalid combination)."""
+    loss = LossConfig(camera_weight=args.camera_weight, focal_weight=args.focal_weight,
+                      match_weight=args.match_weight, match_layer=args.match_layer,
+                      flow_weight=args.flow_weight, flow_layer=args.flow_layer,
+                      match_head=args.match_head, match_moved_only=args.match_moved_only,
+                      match_radius=args.match_radius, contrast_weight=args.contrast_weight,
+                      contrast_temperature=args.contrast_temperature)
     return TrainConfig(size=ModelSize(args.model_size),
                        data=DataConfig(batch=args.batch, frames=args.frames, height=args.height, width=args.width,
                                        seed=args.data_seed, scale_from=args.scale_from,
                                        max_step_deg=args.max_step_deg, head_frames=args.head_frames,
-                                       matches=args.match_weight > 0 or args.flow_weight > 0,
-                                       texture=TexturePattern(args.texture)),
+                                       matches=loss.uses_matches, texture=TexturePattern(args.texture)),
                        optim=OptimConfig(lr=args.lr, warmup_steps=args.warmup),
-                       loss=LossConfig(camera_weight=args.camera_weight, focal_weight=args.focal_weight,
-                                       match_weight=args.match_weight, match_layer=args.match_layer,
-                                       flow_weight=args.flow_weight,
-                                       match_head=args.match_head, match_moved_only=args.match_moved_only,
-                                       match_radius=args.match_radius, contrast_weight=args.contrast_weight,
-                                       contrast_temperature=args.contrast_temperature),
+                       loss=loss,
                        steps=args.steps, chunk=args.chunk, dtype=args.dtype, remat=args.remat, forward=args.forward,
                        init_seed=args.init_seed, init_from=args.init_from, pos_embed_std=args.pos_embed_std,
                        pos_embed_init=args.pos_embed_init, layer_scale_init=args.layer_scale_init,

@@ -105,6 +105,8 @@ class TrainConfig:
             if not (0 <= self.loss.match_layer < model.depth and 0 <= self.loss.match_head < model.num_heads):
                 raise ValueError(f"match_layer must be in [0, {model.depth}) and match_head in "
                                  f"[0, {model.num_heads}), got {self.loss.match_layer}, {self.loss.match_head}")
+            if not 0 <= self.loss.flow_at < model.depth:
+                raise ValueError(f"flow_layer must be in [0, {model.depth}) or -1, got {self.loss.flow_layer}")
         if self.chunk < 1 or self.data.frames % self.chunk:
             raise ValueError(f"frames ({self.data.frames}) must be a positive multiple of chunk ({self.chunk})")
 
@@ -213,7 +215,7 @@ def make_train_step(cfg: TrainConfig, optimizer):
             match = match_loss(params, cfg.model, layer, cfg.loss.match_head, out.layers[layer], out.agg_k[layer],
                                batch.matches, grid, cfg.loss.match_moved_only,
                                cfg.loss.match_radius)
-            match = (*match, flow_loss(out.layers[layer], batch.flow, batch.flow_valid, cfg.model),
+            match = (*match, flow_loss(out.layers[cfg.loss.flow_at], batch.flow, batch.flow_valid, cfg.model),
                      *contrast_loss(out.layers[layer], batch.matches, cfg.model, cfg.loss.contrast_temperature))
         return total_loss(out, batch, cfg.loss, match)
 

@@ -45,7 +45,8 @@ class LossConfig:
     match_head: int = 0  # and the head
     match_moved_only: bool = False  # only patches whose match moved off their grid position count (matching.moved)
     match_radius: int = 0  # > 0: the match softmax over earlier keys within this many patches (matching.near)
-    flow_weight: float = 0.0  # weight of the flow loss on that layer's output (train/matching.flow_loss); 0: off
+    flow_weight: float = 0.0  # weight of the flow loss on a layer's output (train/matching.flow_loss); 0: off
+    flow_layer: int = -1  # the aggregator layer whose output the flow loss reads; -1: match_layer
     contrast_weight: float = 0.0  # weight of the contrastive loss on that layer's input tokens (matching.contrast_loss)
     contrast_temperature: float = 0.1
 
@@ -53,6 +54,11 @@ class LossConfig:
     def uses_matches(self) -> bool:
         """Whether a correspondence term (match, flow or contrast) is on: the batches then need `matches`."""
         return self.match_weight > 0 or self.flow_weight > 0 or self.contrast_weight > 0
+
+    @property
+    def flow_at(self) -> int:
+        """The aggregator layer the flow loss reads (`flow_layer`, or the match layer when that is -1)."""
+        return self.match_layer if self.flow_layer == -1 else self.flow_layer
 
     def __post_init__(self):
         for name in ("camera_weight", "depth_weight", "point_weight", "focal_weight", "match_weight", "flow_weight",
@@ -64,6 +70,8 @@ class LossConfig:
             raise ValueError(f"loss contrast_temperature must be a positive finite number, got {self.contrast_temperature}")
         if self.match_radius < 0:
             raise ValueError(f"loss match_radius must be >= 0, got {self.match_radius}")
+        if self.flow_layer < -1:
+            raise ValueError(f"loss flow_layer must be a layer index or -1 (the match layer), got {self.flow_layer}")
 
 
 def _masked_mean(x, mask):
