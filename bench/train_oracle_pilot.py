@@ -14,6 +14,9 @@ library changed), in training and in the held-out scoring alike:
 * `flow`: each patch's true flow to the previous frame, in patches, and a flag for "has a match" (3 channels):
   what sessions 13-15 tried to make the trunk compute. If the camera learns from this, computing the flow is the
   whole problem; if not, the chaining of frame-to-frame motion into a pose relative to frame 0 also fails.
+  `--flow-noise S` adds Gaussian noise of std S patches to that flow (training and scoring), to ask how good a
+  flow the trunk must compute: S = 0.52 gives a mean squared error of 0.55 (R² ≈ 0.4 at 112 px), what the flow
+  loss's channels reach after 1500 steps (`train_match_pilot.py --flow-weight 1`).
 * `none`: no injection (the control; equals `train_match_pilot.py --weights 0` on the same settings).
 
 A pilot that reads pose scores below the held-out image-blind constants. Writes --out (JSON) and prints it.
@@ -105,6 +108,7 @@ def main():
     ap.add_argument("--max-step-deg", type=float, default=30.0)
     ap.add_argument("--texture", default="noise", choices=["periodic", "noise"])
     ap.add_argument("--heldout", type=int, default=48)
+    ap.add_argument("--flow-noise", type=float, default=0.0, help="std (patches) of noise on the flow oracle")
     ap.add_argument("--out", default="bench/out/train_oracle_pilot.json")
     args = ap.parse_args()
     data = DataConfig(frames=args.frames, height=args.res, width=args.res, max_step_deg=args.max_step_deg,
@@ -123,15 +127,28 @@ def main():
                           optim=OptimConfig(lr=args.lr, warmup_steps=50))
         _, step, score = make_step(cfg, oracle, jnp.asarray(pose_mean), jnp.asarray(pose_std), patches)
         params, opt = fresh_state(cfg)
+        rng = np.random.default_rng(1)
+
+        def noisy(batch):
+            if oracle != "flow" or not args.flow_noise:
+                return batch
+            return batch._replace(flow=batch.flow + args.flow_noise * rng.standard_normal(batch.flow.shape, np.float32))
+
         start, log = time.perf_counter(), []
         for i in range(args.steps):
-            params, opt, parts = step(params, opt, to_device(make_batch(data, i)))
+            params, opt, parts = step(params, opt, to_device(noisy(make_batch(data, i))))
             log.append({k: float(parts[k]) for k in ("camera_T", "camera_R", "depth_reg")})
             if (i + 1) % 250 == 0:
                 tail = {k: round(float(np.median([r[k] for r in log[-250:]])), 4) for k in log[-1]}
                 print(f"oracle {oracle} step {i + 1} {tail} {time.perf_counter() - start:.0f} s", flush=True)
         rows, predicted = [], []
+        rng = np.random.default_rng(2)  # the held-out noise differs from the training noise
+        clean, seen = [], []
         for batch in heldout:
+            valid = np.asarray(batch.flow_valid[0])
+            clean.append(np.asarray(batch.flow[0])[valid])
+            batch = noisy(batch)
+            seen.append(np.asarray(batch.flow[0])[valid])
             t, r, fl, pose = score(params, batch)
             rows.append([float(t), float(r), float(fl)])
             predicted.append(np.asarray(pose[0]))
@@ -140,6 +157,8 @@ def main():
         run = {"oracle": oracle, "train_seconds": time.perf_counter() - start,
                "train_last250": {k: float(np.median([r[k] for r in log[-250:]])) for k in log[-1]},
                "heldout": {"T": mean[0], "R": mean[1], "FL": mean[2],
+                           "oracle_flow_r2": float(1 - np.sum((np.concatenate(seen) - np.concatenate(clean)) ** 2)
+                                                   / np.sum((np.concatenate(clean) - np.concatenate(clean).mean(0)) ** 2)),
                            "pred_T_std_across_sequences": float(np.mean(np.std(predicted[:, 1:, :3], axis=0))),
                            "pred_T_corr": [float(np.corrcoef(predicted[:, 1:, a].ravel(), poses[:, 1:, a].ravel())[0, 1])
                                            for a in range(3)]}}

@@ -1,6 +1,7 @@
-"""bench/train_depth_diagnosis.py, bench/train_pose_probe.py and bench/train_log_summary.py: the probe recovers
-what is there and nothing else; the depth diagnosis runs on the shipped model and its numbers are in range; the
-log summary reads a run's steps, times and loss medians."""
+"""bench/train_depth_diagnosis.py, bench/train_pose_probe.py, bench/train_log_summary.py and
+bench/train_oracle_pilot.py: the probe recovers what is there and nothing else; the depth diagnosis runs on the
+shipped model and its numbers are in range; the log summary reads a run's steps, times and loss medians; the
+oracle reaches the patch tokens and nothing else."""
 from __future__ import annotations
 
 import json
@@ -15,6 +16,7 @@ from stac_jax.cli import DEMO_CHECKPOINT
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "bench"))
 import train_depth_diagnosis as tdd  # noqa: E402
+import train_oracle_pilot as top  # noqa: E402
 import train_pose_probe as tpp  # noqa: E402
 
 
@@ -62,3 +64,35 @@ def test_train_log_summary_reads_a_run(tmp_path):
         tls.main([f"b={tmp_path}", "--out", str(tmp_path / "t.json")])
     with pytest.raises(SystemExit):
         tls.main([str(run)])
+
+
+def test_the_oracle_is_added_to_the_encoders_patch_tokens_only():
+    import flax.linen as nn
+    import jax.numpy as jnp
+
+    from stac_jax.model.encoder import DinoEncoder
+    from stac_jax.train.data import DataConfig, make_batch, to_device
+    from stac_jax.train.loop import init_params
+    from stac_jax.train.sizes import ModelSize, model_config
+
+    cfg = model_config(ModelSize.MICRO, img_size=56)
+    data = DataConfig(frames=3, height=56, width=56, matches=True)
+    batch = to_device(make_batch(data, 1))
+    params = init_params(cfg, 0)["aggregator"]["patch_embed"]
+    encoder = DinoEncoder(cfg.embed_dim, cfg.enc_depth, cfg.enc_heads, cfg.num_register_tokens, cfg.img_size,
+                          cfg.patch_size, cfg.mlp_ratio)
+    images = batch.images.reshape(-1, 56, 56, 3)
+    plain = encoder.apply({"params": params}, images)
+    mean, std = jnp.zeros(9), jnp.ones(9)
+    for oracle, k in (("pose", 9), ("flow", 3)):
+        extra = top.oracle_channels(oracle, batch, mean, std, 16)
+        assert extra.shape == (3, 16, k)
+        with nn.intercept_methods(top.injecting(extra)):
+            got = encoder.apply({"params": params}, images)
+        np.testing.assert_allclose(np.asarray(got[..., :k] - plain[..., :k]), np.asarray(extra), atol=1e-5)
+        np.testing.assert_array_equal(np.asarray(got[..., k:]), np.asarray(plain[..., k:]))
+    flow = top.oracle_channels("flow", batch, mean, std, 16).reshape(-1, 3)
+    np.testing.assert_array_equal(np.asarray(flow[:, 2]), np.asarray(batch.flow_valid[0], np.float32))
+    np.testing.assert_array_equal(np.asarray(flow[:, :2]), np.asarray(batch.flow[0]))
+    pose = top.oracle_channels("pose", batch, mean, std, 16)
+    np.testing.assert_array_equal(np.asarray(pose[:, 5]), np.asarray(batch.pose_enc[0]))
