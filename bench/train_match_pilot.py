@@ -13,7 +13,9 @@ patch token's features, after the supervised layer, the flow loss's layer and th
 frame (in patches). What the head matches: over the patches with a match in the previous frame, its hit rate
 there against the same grid position's (attention by position alone), and on the patches that moved, against two
 matchers that learn nothing (the cosine of its input tokens, the raw pixels' cross-correlation); and how much
-of the true flow the attention pattern itself points to (R² of its mean and best key's offset). Writes --out
+of the true flow the attention pattern itself points to (R² of its mean and best key's offset). The flow loss's
+two channels are scored per patch and averaged over each frame's matched patches against the frame's true mean
+flow (what a pan's rotation is read from). Writes --out
 (JSON) and prints it; `--save DIR` keeps each run's params as a checkpoint, `--evaluate CHECKPOINT` re-scores one.
 """
 from __future__ import annotations
@@ -155,7 +157,7 @@ def evaluate(cfg: TrainConfig, params, batches) -> dict:
                                                                              cfg.data.frames, grid), cosine)
 
     rows, poses, probe, attended = [], [], {"match_layer": ([], []), "flow_layer": ([], []), "last_layer": ([], [])}, ([], [], [])
-    prev_hits, cosine_hits = [], []
+    prev_hits, cosine_hits, frame_means, channel_values = [], [], ([], []), []
     for batch in batches:
         scores, pose, here, flow_here, last, seen, hits, cosine = run(params, batch)
         prev_hits.append(np.asarray(hits))
@@ -169,6 +171,14 @@ def evaluate(cfg: TrainConfig, params, batches) -> dict:
         attended[1].append(np.asarray(hard)[which])
         attended[2].append(flow)
         m = grid[0] * grid[1]
+        # the flow loss's two channels, averaged over each later frame's matched patches, against the true mean flow
+        channels = np.asarray(flow_here[0])[:, cfg.model.patch_start_idx:, cfg.model.embed_dim:cfg.model.embed_dim + 2]
+        true_flow, valid = np.asarray(batch.flow[0]).reshape(cfg.data.frames, m, 2), has.reshape(cfg.data.frames, m)
+        channel_values.append(channels.reshape(-1, 2)[which])
+        for frame in range(1, cfg.data.frames):
+            if valid[frame].any():
+                frame_means[0].append(channels[frame][valid[frame]].mean(axis=0))
+                frame_means[1].append(true_flow[frame][valid[frame]].mean(axis=0))
         for name, tokens in (("match_layer", here), ("flow_layer", flow_here), ("last_layer", last)):
             tok = np.asarray(tokens[0])[:, cfg.model.patch_start_idx:].reshape(cfg.data.frames * m, -1)
             probe[name][0].append(tok[which])
@@ -181,6 +191,8 @@ def evaluate(cfg: TrainConfig, params, batches) -> dict:
             "token_cosine_matcher": previous_frame_summary(np.sum(cosine_hits, axis=0)),
             "attended_flow_r2": r2(np.concatenate(attended[0]), np.concatenate(attended[2])),
             "best_key_flow_r2": r2(np.concatenate(attended[1]), np.concatenate(attended[2])),
+            "flow_channels_r2": r2(np.concatenate(channel_values), np.concatenate(attended[2])),
+            "frame_mean_flow_r2": r2(np.stack(frame_means[0]), np.stack(frame_means[1])),
             "pred_T_std_across_sequences": float(np.mean(np.std(poses[:, 1:, :3], axis=0))),
             **{f"flow_probe_r2_{name}": flow_probe(np.concatenate(x), np.concatenate(y))
                for name, (x, y) in probe.items()}}
