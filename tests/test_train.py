@@ -25,7 +25,8 @@ from stac_jax.train.cli import build_parser, config_from_args, main as cli_main
 from stac_jax.train.data import Batch, DataConfig, make_batch, to_device
 from stac_jax.train.forward import causal_forward
 from stac_jax.attention import AttentionImpl
-from stac_jax.train.loop import TrainConfig, export_latest, fresh_state, init_params, train, train_step_for
+from stac_jax.train.loop import (TrainConfig, Trainable, export_latest, fresh_state, init_params, train,
+                                  train_step_for)
 from stac_jax.train.snapshot import main as snapshot_main
 from stac_jax.train.optim import OptimConfig
 from stac_jax.train.sizes import ModelSize, model_config
@@ -213,6 +214,32 @@ def test_train_step_lowers_loss_on_fixed_batch():
     assert np.isfinite(float(metrics["objective"])) and float(metrics["grad_norm"]) > 0
     assert float(metrics["objective"]) < first - 0.05 * abs(first), (first, float(metrics["objective"]))
     assert step._cache_size() == 1  # one compiled train step (train() below reuses it)
+
+
+def test_training_the_camera_head_alone_leaves_every_other_param_and_lowers_the_camera_loss():
+    cfg = dataclasses.replace(CFG, trainable="camera-head")
+    assert cfg.trainable is Trainable.CAMERA_HEAD
+    assert TrainConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+    assert TrainConfig.from_dict({k: v for k, v in CFG.to_dict().items() if k != "trainable"}).trainable \
+        is Trainable.ALL  # a run directory from before the option reads as training everything
+    _, step = train_step_for(cfg)
+    params, state = fresh_state(cfg)
+    start = jax.tree.map(np.asarray, params)
+    batch = to_device(make_batch(cfg.data, 0))
+    camera = []
+    for _ in range(5):
+        params, state, metrics = step(params, state, batch)
+        camera.append(float(metrics["camera_camera"]))
+    assert camera[-1] < camera[0] - 0.05 * camera[0], camera
+    for name in start:
+        same = jax.tree.leaves(jax.tree.map(lambda a, b: bool(np.array_equal(a, np.asarray(b))), start[name],
+                                            params[name]))
+        if name == "camera_head":
+            assert not all(same), "the camera head did not change"
+        else:
+            assert all(same), f"{name} changed although only the camera head trains"
+    args = build_parser().parse_args(["--out", "x", "--steps", "3", "--train-only", "camera-head"])
+    assert config_from_args(args).trainable is Trainable.CAMERA_HEAD
 
 
 def _nan_depth_batch(index):

@@ -14,7 +14,7 @@ import sys
 from stac_jax.eval.synthetic.scene import TexturePattern
 from stac_jax.train.data import SCALE_FROM, DataConfig
 from stac_jax.train.forward import METHODS
-from stac_jax.train.loop import DTYPES, TrainConfig, train
+from stac_jax.train.loop import DTYPES, TrainConfig, Trainable, train
 from stac_jax.train.losses import LossConfig
 from stac_jax.train.optim import OptimConfig
 from stac_jax.train.sizes import ModelSize
@@ -74,6 +74,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the fresh LayerScale gammas (VGGT's 0.01; 1: full residual branches; TRAINING.md, session 14)")
     p.add_argument("--qk-norm-init", type=float, default=1.0,
                    help="the fresh q/k-norm scales (1; attention logits are bounded by its square times sqrt(D))")
+    p.add_argument("--train-only", default="all", choices=[t.value for t in Trainable],
+                   help="update only these params (camera-head: the camera head on the frozen trunk of --init-from; "
+                        "docs/TRAINING.md, session 16)")
     p.add_argument("--init-from", default=None, metavar="CHECKPOINT",
                    help="start from this stac_jax checkpoint's params (fine-tuning; fresh optimiser state)")
     p.add_argument("--checkpoint-every", type=int, default=50)
@@ -101,7 +104,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
                        steps=args.steps, chunk=args.chunk, dtype=args.dtype, remat=args.remat, forward=args.forward,
                        init_seed=args.init_seed, init_from=args.init_from, pos_embed_std=args.pos_embed_std,
                        pos_embed_init=args.pos_embed_init, layer_scale_init=args.layer_scale_init,
-                       qk_norm_init=args.qk_norm_init,
+                       qk_norm_init=args.qk_norm_init, trainable=Trainable(args.train_only),
                        checkpoint_every=args.checkpoint_every)
 
 

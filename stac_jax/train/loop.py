@@ -4,6 +4,7 @@
       train_config.json   the run's TrainConfig (a resumed run must match it)
       state/<step>/       orbax CheckpointManager: params, optimiser state, step (last `keep` kept)
       log.json            {"config": ..., "entries": [{"step", "time_s", "lr", "objective", ...}]}
+                          (time_s: wall seconds of the step, the next batch rendered meanwhile)
       final/              stac_jax checkpoint (stac_jax.load), written when the run reaches `steps`
 
 The data of step i depends only on (data seed, i) and the step is deterministic on CPU, so a killed run resumed
@@ -49,6 +50,14 @@ class PositionTable(enum.Enum):
     # pos_embed_std / 0.7 (sin-cos values have std ~0.7); differences of positions are then smooth in the channels
 
 
+class Trainable(enum.Enum):
+    """Which params a run updates (the others stay as they started: an `init_from` checkpoint's)."""
+
+    ALL = "all"
+    CAMERA_HEAD = "camera-head"  # the camera head alone on a frozen trunk (docs/TRAINING.md, session 16): the
+    # gradient flows through the head only, so a step costs little more than the forward
+
+
 def sincos_table(grid: int, channels: int) -> np.ndarray:
     """[1 + grid², C] 2D sin-cos position table (the first row, the class token's, 0)."""
     if channels % 4:
@@ -77,12 +86,14 @@ class TrainConfig:
     pos_embed_init: PositionTable = PositionTable.NORMAL  # how it is drawn
     layer_scale_init: float = 0.01  # the fresh LayerScale gammas (VGGT's and DINOv2's 0.01; 1: full residual branches)
     qk_norm_init: float = 1.0  # the fresh q/k-norm scales: attention logits are bounded by qk_norm_init² · √D
+    trainable: Trainable = Trainable.ALL  # which params the run updates
     checkpoint_every: int = 50
     keep: int = 2
 
     def __post_init__(self):
         object.__setattr__(self, "size", as_enum(ModelSize, self.size))
         object.__setattr__(self, "pos_embed_init", as_enum(PositionTable, self.pos_embed_init))
+        object.__setattr__(self, "trainable", as_enum(Trainable, self.trainable))
         if self.dtype not in DTYPES:
             raise ValueError(f"dtype must be one of {sorted(DTYPES)}, got {self.dtype!r}")
         if not 0.0 < self.pos_embed_std < float("inf"):
@@ -118,6 +129,7 @@ class TrainConfig:
         d = dataclasses.asdict(self)
         d["size"] = self.size.value
         d["pos_embed_init"] = self.pos_embed_init.value
+        d["trainable"] = self.trainable.value
         d["data"]["texture"] = self.data.texture.value
         return d
 
@@ -219,10 +231,24 @@ def make_train_step(cfg: TrainConfig, optimizer):
                      *contrast_loss(out.layers[layer], batch.matches, cfg.model, cfg.loss.contrast_temperature))
         return total_loss(out, batch, cfg.loss, match)
 
+    def gradients(params, batch: Batch):
+        if cfg.trainable is Trainable.ALL:
+            return jax.value_and_grad(loss_fn, has_aux=True)(params, batch)
+        # the camera head alone: differentiate through it only; every other param gets a zero gradient
+        head_loss = lambda head: loss_fn({**params, "camera_head": head}, batch)  # noqa: E731
+        value, head_grads = jax.value_and_grad(head_loss, has_aux=True)(params["camera_head"])
+        return value, {**jax.tree.map(jnp.zeros_like, params), "camera_head": head_grads}
+
+    def frozen(updates):  # zero updates outside the trainable params (AdamW's weight decay included)
+        if cfg.trainable is Trainable.ALL:
+            return updates
+        return {**jax.tree.map(jnp.zeros_like, updates), "camera_head": updates["camera_head"]}
+
     def step(params, opt_state, batch: Batch):
-        (_, parts), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, batch)
+        (_, parts), grads = gradients(params, batch)
         grad_norm = _global_norm(grads)
         updates, new_opt_state = optimizer.update(grads, opt_state, params)
+        updates = frozen(updates)
         new_params = jax.tree.map(lambda p, u: p + u, params, updates)
         # a non-finite gradient skips the update (params and optimiser state kept), as AMP's loss scaler does
         finite = jnp.isfinite(grad_norm)
@@ -354,10 +380,12 @@ def train(cfg: TrainConfig, out, resume: bool = False, time_limit_s: float | Non
         entries = [e for e in entries if e["step"] <= start]
         t0 = time.perf_counter()
         step = start
+        batch = to_device(make_batch(cfg.data, step)) if step < cfg.steps else None
         while step < cfg.steps:
-            batch = to_device(make_batch(cfg.data, step))
             t_step = time.perf_counter()
-            params, opt_state, metrics = step_fn(params, opt_state, batch)
+            params, opt_state, metrics = step_fn(params, opt_state, batch)  # dispatched; runs in the background
+            # the next batch is rendered while this step computes (the same batches as without the overlap)
+            batch = to_device(make_batch(cfg.data, step + 1)) if step + 1 < cfg.steps else None
             metrics = {k: float(v) for k, v in metrics.items()}  # blocks until the step is done
             step += 1
             entries.append({"step": step, "time_s": time.perf_counter() - t_step, "lr": float(lr_at(step - 1)),
