@@ -113,6 +113,13 @@ def raw_pixel_hits(batches, frames: int, patch: int) -> dict:
     return previous_frame_summary(counts)
 
 
+def frame_slope(got, want) -> list[float]:
+    """Per axis, the least-squares slope of got [N, 2] on want [N, 2] (both centred): 1 if the motion is
+    estimated at its true size, < 1 if it is shrunk toward zero."""
+    got, want = got - got.mean(axis=0), want - want.mean(axis=0)
+    return [float(np.sum(got[:, a] * want[:, a]) / np.sum(want[:, a] ** 2)) for a in range(2)]
+
+
 def r2(got, want) -> float:
     """1 − SSE / SST of predictions got [N, 2] against want [N, 2] (no fit)."""
     return float(1.0 - np.sum((got - want) ** 2) / np.sum((want - want.mean(axis=0)) ** 2))
@@ -193,6 +200,9 @@ def evaluate(cfg: TrainConfig, params, batches) -> dict:
             "best_key_flow_r2": r2(np.concatenate(attended[1]), np.concatenate(attended[2])),
             "flow_channels_r2": r2(np.concatenate(channel_values), np.concatenate(attended[2])),
             "frame_mean_flow_r2": r2(np.stack(frame_means[0]), np.stack(frame_means[1])),
+            "frame_mean_flow_slope": frame_slope(np.stack(frame_means[0]), np.stack(frame_means[1])),
+            "frame_mean_flow_corr": [float(np.corrcoef(np.stack(frame_means[0])[:, a], np.stack(frame_means[1])[:, a])[0, 1])
+                                     for a in range(2)],
             "pred_T_std_across_sequences": float(np.mean(np.std(poses[:, 1:, :3], axis=0))),
             **{f"flow_probe_r2_{name}": flow_probe(np.concatenate(x), np.concatenate(y))
                for name, (x, y) in probe.items()}}

@@ -16,7 +16,10 @@ library changed), in training and in the held-out scoring alike:
   whole problem; if not, the chaining of frame-to-frame motion into a pose relative to frame 0 also fails.
   `--flow-noise S` adds Gaussian noise of std S patches to that flow (training and scoring), to ask how good a
   flow the trunk must compute: S = 0.52 gives a mean squared error of 0.55 (R² ≈ 0.4 at 112 px), what the flow
-  loss's channels reach after 1500 steps (`train_match_pilot.py --flow-weight 1`).
+  loss's channels reach after 1500 steps (`train_match_pilot.py --flow-weight 1`). `--frame-noise S` adds noise
+  of std S shared by all patches of a frame, which does not average out over the frame: S = 0.45 leaves R² 0.44
+  of the frames' mean flow, and with `--flow-noise 0.35` R² 0.28 per patch: what the trunk's own flow channels
+  reach after 4500 steps.
 * `none`: no injection (the control; equals `train_match_pilot.py --weights 0` on the same settings).
 
 A pilot that reads pose scores below the held-out image-blind constants. Writes --out (JSON) and prints it.
@@ -109,6 +112,8 @@ def main():
     ap.add_argument("--texture", default="noise", choices=["periodic", "noise"])
     ap.add_argument("--heldout", type=int, default=48)
     ap.add_argument("--flow-noise", type=float, default=0.0, help="std (patches) of noise on the flow oracle")
+    ap.add_argument("--frame-noise", type=float, default=0.0,
+                    help="std (patches) of noise on the flow oracle shared by the patches of a frame")
     ap.add_argument("--out", default="bench/out/train_oracle_pilot.json")
     args = ap.parse_args()
     data = DataConfig(frames=args.frames, height=args.res, width=args.res, max_step_deg=args.max_step_deg,
@@ -130,9 +135,13 @@ def main():
         rng = np.random.default_rng(1)
 
         def noisy(batch):
-            if oracle != "flow" or not args.flow_noise:
+            if oracle != "flow" or not (args.flow_noise or args.frame_noise):
                 return batch
-            return batch._replace(flow=batch.flow + args.flow_noise * rng.standard_normal(batch.flow.shape, np.float32))
+            b, n, _ = batch.flow.shape
+            shared = rng.standard_normal((b, args.frames, 1, 2), np.float32)
+            shared = np.broadcast_to(shared, (b, args.frames, n // args.frames, 2)).reshape(b, n, 2)
+            return batch._replace(flow=batch.flow + args.flow_noise * rng.standard_normal(batch.flow.shape, np.float32)
+                                  + args.frame_noise * shared)
 
         start, log = time.perf_counter(), []
         for i in range(args.steps):
@@ -143,12 +152,18 @@ def main():
                 print(f"oracle {oracle} step {i + 1} {tail} {time.perf_counter() - start:.0f} s", flush=True)
         rows, predicted = [], []
         rng = np.random.default_rng(2)  # the held-out noise differs from the training noise
-        clean, seen = [], []
+        clean, seen, frame_clean, frame_seen = [], [], [], []
         for batch in heldout:
             valid = np.asarray(batch.flow_valid[0])
             clean.append(np.asarray(batch.flow[0])[valid])
+            true_flow = np.asarray(batch.flow[0])
             batch = noisy(batch)
             seen.append(np.asarray(batch.flow[0])[valid])
+            for frame in range(1, args.frames):
+                here = slice(frame * patches, (frame + 1) * patches)
+                if valid[here].any():
+                    frame_clean.append(true_flow[here][valid[here]].mean(axis=0))
+                    frame_seen.append(np.asarray(batch.flow[0])[here][valid[here]].mean(axis=0))
             t, r, fl, pose = score(params, batch)
             rows.append([float(t), float(r), float(fl)])
             predicted.append(np.asarray(pose[0]))
@@ -159,6 +174,8 @@ def main():
                "heldout": {"T": mean[0], "R": mean[1], "FL": mean[2],
                            "oracle_flow_r2": float(1 - np.sum((np.concatenate(seen) - np.concatenate(clean)) ** 2)
                                                    / np.sum((np.concatenate(clean) - np.concatenate(clean).mean(0)) ** 2)),
+                           "oracle_frame_mean_flow_r2": float(1 - np.sum((np.stack(frame_seen) - np.stack(frame_clean)) ** 2)
+                                                              / np.sum((np.stack(frame_clean) - np.stack(frame_clean).mean(0)) ** 2)),
                            "pred_T_std_across_sequences": float(np.mean(np.std(predicted[:, 1:, :3], axis=0))),
                            "pred_T_corr": [float(np.corrcoef(predicted[:, 1:, a].ravel(), poses[:, 1:, a].ravel())[0, 1])
                                            for a in range(3)]}}

@@ -6,7 +6,7 @@ The trained model's camera head predicts near-constant poses (docs/TRAINING.md, 
 Either the trunk computes pose-informative features that the head fails to read, or it does not compute them.
 This fits ridge regressions (standardised features, the best of λ ∈ {1, 10, 100, 1000} on the test set) from
 the last aggregator layer's features of frame f, on `--train` training sequences, and scores R² on `--test`
-held-out ones (4 frames, 3–15° steps, the training distribution), for f = 1 and 3 and every target of the
+held-out ones (4 frames, 3–15° steps or `--max-step-deg`, the periodic texture or `--texture`), for f = 1 and 3 and every target of the
 pose encoding (translation, quaternion, FoV): features = the camera token, the mean of the patch tokens, and
 both plus frame 0's patch mean. Controls, read by the same probe: the spread of the frame's GT log depth (image
 content the depth head does predict) and the frame's mean brightness (in the input itself). R² ≤ 0: nothing
@@ -27,6 +27,7 @@ import numpy as np
 import stac_jax
 from stac_jax.attention import AttentionImpl
 from stac_jax.cli import DEMO_CHECKPOINT
+from stac_jax.eval.synthetic.scene import TexturePattern
 from stac_jax.eval.synthetic.training import Split
 from stac_jax.model.vggt import CausalVGGT
 from stac_jax.train.data import DataConfig, make_batch
@@ -52,9 +53,11 @@ def features_fn(model):
     return run
 
 
-def collect(model, split: Split, count: int):
+def collect(model, split: Split, count: int, max_step_deg: float = 15.0,
+            texture: TexturePattern = TexturePattern.PERIODIC):
     run = features_fn(model)
-    data = DataConfig(frames=FRAMES, height=model.config.img_size, width=model.config.img_size, max_step_deg=15.0)
+    data = DataConfig(frames=FRAMES, height=model.config.img_size, width=model.config.img_size,
+                      max_step_deg=max_step_deg, texture=texture)
     cam, patches, target, head = [], [], [], []
     for i in range(count):
         b = make_batch(data, i, split)
@@ -78,8 +81,8 @@ def ridge_r2(x, y, x_test, y_test) -> tuple[float, np.ndarray]:
     return best
 
 
-def probe(model, n_train: int, n_test: int) -> dict:
-    train, test = collect(model, Split.TRAIN, n_train), collect(model, Split.HELD_OUT, n_test)
+def probe(model, n_train: int, n_test: int, **data) -> dict:
+    train, test = collect(model, Split.TRAIN, n_train, **data), collect(model, Split.HELD_OUT, n_test, **data)
     rows = {}
     for f in (1, 3):
         variants = {"camera token": (train[0][:, f], test[0][:, f]),
@@ -100,11 +103,14 @@ def main() -> None:
     ap.add_argument("--checkpoint", action="append", default=None)
     ap.add_argument("--train", type=int, default=300)
     ap.add_argument("--test", type=int, default=100)
+    ap.add_argument("--max-step-deg", type=float, default=15.0)
+    ap.add_argument("--texture", default="periodic", choices=[t.value for t in TexturePattern])
     ap.add_argument("--out", default="bench/out/train_pose_probe.json")
     args = ap.parse_args()
     results = {}
     for path in args.checkpoint or [DEMO_CHECKPOINT]:
-        rows = probe(stac_jax.load(path), args.train, args.test)
+        rows = probe(stac_jax.load(path), args.train, args.test, max_step_deg=args.max_step_deg,
+                     texture=TexturePattern(args.texture))
         results[str(path)] = rows
         print(path)
         for name, r2 in rows.items():
@@ -112,6 +118,7 @@ def main() -> None:
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
     with open(args.out, "w") as f:
         json.dump({"train_sequences": args.train, "test_sequences": args.test, "frames": FRAMES,
+                   "max_step_deg": args.max_step_deg, "texture": args.texture,
                    "results": results}, f, indent=1)
     print(f"wrote {args.out}")
 
