@@ -262,6 +262,19 @@ def test_non_finite_gradient_skips_the_update():
     assert step._cache_size() == 1
 
 
+def test_the_overlapped_loop_feeds_step_i_the_batch_of_step_i(tmp_path, monkeypatch):
+    import stac_jax.train.loop as loop
+
+    rendered, fed = [], []
+    monkeypatch.setattr(loop, "make_batch", lambda data, index: rendered.append(index) or make_batch(data, index))
+    optimizer, step = train_step_for(CFG)
+    monkeypatch.setattr(loop, "train_step_for", lambda cfg: (optimizer, lambda p, o, b: (
+        fed.append(int(np.asarray(b.images).sum() * 1e3)) or step(p, o, b))))
+    train(CFG, tmp_path / "run", log=lambda _: None)
+    assert rendered == list(range(CFG.steps))  # each batch rendered once, in order, none past the last step
+    assert fed == [int(np.asarray(make_batch(CFG.data, i).images).sum() * 1e3) for i in range(CFG.steps)]
+
+
 def test_a_run_that_keeps_skipping_is_stopped_as_diverged(tmp_path, monkeypatch):
     import stac_jax.train.loop as loop
 
