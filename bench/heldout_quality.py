@@ -2,9 +2,11 @@
 as a percentage of the path (Sim(3)), point Acc — for one or more checkpoints, side by side on the same sequences.
 
     PYTHONPATH=. python bench/heldout_quality.py [--checkpoint DIR ...] [--sequences 24] [--frames 16]
+        [--texture periodic|noise] [--max-step-deg 60]
 
 Sequences: `make_sequence` of the held-out seeds HELD_OUT_START + 2000 + i (never drawn in training; not the
-sample, not tests/test_demo.py's OTHER_SEED), at the model's training size, streamed with the full cache in
+sample, not tests/test_demo.py's OTHER_SEED), at the model's training size, with the sample's texture and camera
+steps unless told (`stac_jax.sample.SAMPLE_PATTERN`, `SAMPLE_MAX_STEP_DEG`: the shipped model's training rooms), streamed with the full cache in
 chunks of 1 (the training forward's causality). The same scoring as `stac-jax reconstruct` (`ground_truth.score`).
 Writes bench/out/heldout_quality.json (means and medians per checkpoint, and every sequence's numbers).
 """
@@ -18,8 +20,10 @@ import numpy as np
 
 import stac_jax
 from stac_jax.cli import DEMO_CHECKPOINT
+from stac_jax.eval.synthetic.scene import TexturePattern
 from stac_jax.eval.synthetic.training import HELD_OUT_START, make_sequence
 from stac_jax.ground_truth import GroundTruth, score
+from stac_jax.sample import SAMPLE_MAX_STEP_DEG, SAMPLE_PATTERN
 
 FIRST_SEED = HELD_OUT_START + 2000
 TARGETS = {"abs_rel": 0.10, "delta_125": 0.90, "ate_percent": 5.0}
@@ -30,10 +34,11 @@ def _truth(seq) -> GroundTruth:
                        seq.extrinsic.astype(np.float64))
 
 
-def evaluate(model, seeds, frames: int, size: int) -> list[dict]:
+def evaluate(model, seeds, frames: int, size: int, pattern: TexturePattern = SAMPLE_PATTERN,
+             max_step_deg: float = SAMPLE_MAX_STEP_DEG) -> list[dict]:
     rows = []
     for seed in seeds:
-        seq = make_sequence(seed, frames, size, size)
+        seq = make_sequence(seed, frames, size, size, max_step_deg, pattern)
         out = list(stac_jax.stream(list(seq.images), model, stac_jax.CacheConfig.full(frames), 1))
         pred = {f: np.stack([np.asarray(getattr(r, f)) for r in out]) for f in ("depth", "world_points", "extrinsic")}
         err = score(_truth(seq), pred["depth"], pred["world_points"], pred["extrinsic"])
@@ -57,13 +62,16 @@ def main() -> None:
                     "default: the shipped model)")
     ap.add_argument("--sequences", type=int, default=24)
     ap.add_argument("--frames", type=int, default=16)
+    ap.add_argument("--texture", choices=[p.value for p in TexturePattern], default=SAMPLE_PATTERN.value)
+    ap.add_argument("--max-step-deg", type=float, default=SAMPLE_MAX_STEP_DEG)
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "out", "heldout_quality.json"))
     args = ap.parse_args()
+    pattern = TexturePattern(args.texture)
     seeds = [FIRST_SEED + i for i in range(args.sequences)]
     results = {}
     for path in args.checkpoint or [DEMO_CHECKPOINT]:
         model = stac_jax.load(path)
-        rows = evaluate(model, seeds, args.frames, model.config.img_size)
+        rows = evaluate(model, seeds, args.frames, model.config.img_size, pattern, args.max_step_deg)
         results[path] = dict(summary=summarise(rows), sequences=rows)
         s = results[path]["summary"]
         print(f"{path}: AbsRel {s['abs_rel_mean']:.3f} (median {s['abs_rel_median']:.3f})  "
@@ -73,7 +81,8 @@ def main() -> None:
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
     tmp = args.out + ".tmp"
     with open(tmp, "w") as f:
-        json.dump(dict(seeds=seeds, frames=args.frames, cache="full, chunk 1", targets=TARGETS, results=results),
+        json.dump(dict(seeds=seeds, frames=args.frames, texture=pattern.value, max_step_deg=args.max_step_deg,
+                       cache="full, chunk 1", targets=TARGETS, results=results),
                   f, indent=1)
     os.replace(tmp, args.out)
     print(f"wrote {args.out}")

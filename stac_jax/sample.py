@@ -23,6 +23,7 @@ import textwrap
 
 import numpy as np
 
+from stac_jax.eval.synthetic.scene import TexturePattern
 from stac_jax.eval.synthetic.training import HELD_OUT_START, make_sequence
 from stac_jax.ground_truth import FILE_NAME, save_ground_truth
 
@@ -32,6 +33,8 @@ MODEL_DIR = os.path.join(ASSETS, "small_synthetic")
 SAMPLE_SEED = 1_000_506  # held out (>= HELD_OUT_START)
 SAMPLE_FRAMES = 16  # 4 chunks of 4 (STAC's default chunk)
 SAMPLE_SIZE = 112  # the shipped model's training frame size (H = W)
+SAMPLE_PATTERN = TexturePattern.PERIODIC  # the surfaces' texture of the shipped model's training rooms
+SAMPLE_MAX_STEP_DEG = 60.0  # the largest camera step per frame of its training paths (`random_loop`)
 MAX_MODEL_BYTES = 40 * 2**20
 
 
@@ -39,21 +42,24 @@ def frame_name(i: int) -> str:
     return f"frame_{i:03d}.png"
 
 
-def render_sample(seed: int = SAMPLE_SEED, frames: int = SAMPLE_FRAMES, size: int = SAMPLE_SIZE):
+def render_sample(seed: int = SAMPLE_SEED, frames: int = SAMPLE_FRAMES, size: int = SAMPLE_SIZE,
+                  pattern: TexturePattern = SAMPLE_PATTERN, max_step_deg: float = SAMPLE_MAX_STEP_DEG):
     """-> (uint8 frames [S, H, W, 3], the `TrainSequence` with its ground truth)."""
     if seed < HELD_OUT_START:
         raise ValueError(f"seed {seed} is a training seed; the sample must be held out (>= {HELD_OUT_START})")
-    seq = make_sequence(seed, frames, size, size)
+    seq = make_sequence(seed, frames, size, size, max_step_deg, TexturePattern(pattern))
     return np.clip(np.round(seq.images * 255.0), 0, 255).astype(np.uint8), seq
 
 
 def write_sample(out_dir=SAMPLE_DIR, seed: int = SAMPLE_SEED, frames: int = SAMPLE_FRAMES,
-                 size: int = SAMPLE_SIZE) -> list[str]:
+                 size: int = SAMPLE_SIZE, pattern: TexturePattern = SAMPLE_PATTERN,
+                 max_step_deg: float = SAMPLE_MAX_STEP_DEG) -> list[str]:
     """Write `frame_NNN.png` and `ground_truth.npz` into `out_dir`, replacing the PNGs and ground truth that
     were there (nothing else in it is touched). Returns the written paths."""
     from PIL import Image
 
-    images, seq = render_sample(seed, frames, size)
+    pattern = TexturePattern(pattern)
+    images, seq = render_sample(seed, frames, size, pattern, max_step_deg)
     os.makedirs(out_dir, exist_ok=True)
     for name in os.listdir(out_dir):
         if (name.startswith("frame_") and name.endswith(".png")) or name == FILE_NAME:
@@ -65,7 +71,8 @@ def write_sample(out_dir=SAMPLE_DIR, seed: int = SAMPLE_SEED, frames: int = SAMP
         Image.fromarray(img).save(paths[-1], optimize=True)
     depth = np.where(seq.valid, seq.depth, 0.0)
     meta = {"generator": "stac_jax.eval.synthetic.training.make_sequence", "seed": seed, "split": "held_out",
-            "frames": frames, "height": size, "width": size, "units": "metres",
+            "frames": frames, "height": size, "width": size, "texture": pattern.value,
+            "max_step_deg": float(max_step_deg), "units": "metres",
             "made_by": "python -m stac_jax.sample frames"}
     paths.append(os.path.join(out_dir, FILE_NAME))
     save_ground_truth(paths[-1], depth, seq.intrinsic, seq.extrinsic, names, meta)
@@ -163,6 +170,8 @@ def main(argv=None) -> int:
     f.add_argument("--seed", type=int, default=SAMPLE_SEED)
     f.add_argument("--frames", type=int, default=SAMPLE_FRAMES)
     f.add_argument("--size", type=int, default=SAMPLE_SIZE)
+    f.add_argument("--texture", choices=[p.value for p in TexturePattern], default=SAMPLE_PATTERN.value)
+    f.add_argument("--max-step-deg", type=float, default=SAMPLE_MAX_STEP_DEG)
     m = sub.add_parser("model", help="install a trained export as the bundled default model")
     m.add_argument("export", help="a stac-jax checkpoint directory, e.g. a training run's final/")
     m.add_argument("--out", default=MODEL_DIR)
@@ -172,7 +181,8 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     try:
         if args.what == "frames":
-            paths = write_sample(args.out, args.seed, args.frames, args.size)
+            paths = write_sample(args.out, args.seed, args.frames, args.size, TexturePattern(args.texture),
+                                 args.max_step_deg)
             total = sum(os.path.getsize(p) for p in paths)
             print(f"wrote {len(paths) - 1} frames and {FILE_NAME} to {args.out} ({total / 1024:.0f} KiB, seed "
                   f"{args.seed})")

@@ -35,6 +35,8 @@ from stac_jax.ground_truth import (DEPTH_EVAL, FILE_NAME, GroundTruth, load_grou
                                    score)
 from stac_jax.io import list_images
 from stac_jax.model.geometry import camera_to_world, unproject_depth
+from stac_jax import sample as sample_script
+from stac_jax.eval.synthetic.scene import TexturePattern
 from stac_jax.sample import SAMPLE_FRAMES, SAMPLE_SEED, SAMPLE_SIZE, render_sample
 from stac_jax.train.loop import init_params
 from stac_jax.train.sizes import ModelSize, model_config
@@ -122,6 +124,19 @@ def test_the_sample_is_what_the_script_renders_from_a_held_out_seed():
     np.testing.assert_allclose(gt.intrinsic, seq.intrinsic, atol=1e-6)
     np.testing.assert_allclose(gt.world_points()[gt.valid], seq.world_points[seq.valid], atol=5e-3)  # fp16 depth
     assert sum(os.path.getsize(os.path.join(DEMO_FRAMES, f)) for f in os.listdir(DEMO_FRAMES)) < 700_000
+
+
+def test_the_sample_script_renders_the_texture_and_camera_steps_it_is_told(tmp_path):
+    assert sample_script.main(["frames", "--out", str(tmp_path), "--frames", "2", "--size", "32", "--texture",
+                               "noise", "--max-step-deg", "20"]) == 0
+    gt = load_ground_truth(str(tmp_path / FILE_NAME))
+    assert gt.meta["texture"] == "noise" and gt.meta["max_step_deg"] == 20.0
+    noise, seq = render_sample(SAMPLE_SEED, 2, 32, TexturePattern.NOISE, 20.0)
+    periodic, _ = render_sample(SAMPLE_SEED, 2, 32, TexturePattern.PERIODIC, 20.0)
+    wrote = np.stack([np.asarray(Image.open(f).convert("RGB")) for f in list_images(str(tmp_path))])
+    assert np.abs(wrote.astype(int) - noise.astype(int)).max() <= 1
+    assert np.abs(wrote.astype(int) - periodic.astype(int)).mean() > 5  # the texture is not the default's
+    np.testing.assert_allclose(gt.extrinsic, seq.extrinsic, atol=1e-6)
 
 
 def test_the_truth_itself_scores_zero_and_noise_scores_what_the_metrics_say():

@@ -238,8 +238,11 @@ def test_training_the_camera_head_alone_leaves_every_other_param_and_lowers_the_
             assert not all(same), "the camera head did not change"
         else:
             assert all(same), f"{name} changed although only the camera head trains"
-    args = build_parser().parse_args(["--out", "x", "--steps", "3", "--train-only", "camera-head"])
+    args = build_parser().parse_args(["--out", "x", "--steps", "3", "--train-only", "camera-head",
+                                      "--init-from", "ckpt"])
     assert config_from_args(args).trainable is Trainable.CAMERA_HEAD
+    with pytest.raises(ValueError, match="--train-only camera-head .* needs --init-from"):
+        config_from_args(build_parser().parse_args(["--out", "x", "--steps", "3", "--train-only", "camera-head"]))
 
 
 def _nan_depth_batch(index):

@@ -88,6 +88,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
     """The run's TrainConfig from the parsed command line (ValueError on an invalid combination)."""
+    if args.train_only != Trainable.ALL.value and args.init_from is None:
+        raise ValueError(f"--train-only {args.train_only} freezes every other param: it needs --init-from CKPT "
+                         "(a trained model to keep), not a random initialisation")
     loss = LossConfig(camera_weight=args.camera_weight, focal_weight=args.focal_weight,
                       match_weight=args.match_weight, match_layer=args.match_layer,
                       flow_weight=args.flow_weight, flow_layer=args.flow_layer,
