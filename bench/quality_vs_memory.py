@@ -72,7 +72,8 @@ from stac_jax.eval.harness import PointSource, predicted_points, stream_sequence
 from stac_jax.eval.pose_metrics import apply_sim3, pose_metrics, umeyama  # noqa: E402
 from stac_jax.eval.recon_metrics import ReconEvalConfig, recon_metrics  # noqa: E402
 from stac_jax.eval.synthetic import training as synth  # noqa: E402
-from stac_jax.eval.synthetic.scene import Scene  # noqa: E402
+from stac_jax.eval.synthetic.scene import Scene, TexturePattern  # noqa: E402
+from stac_jax.sample import SAMPLE_PATTERN  # noqa: E402
 from stac_jax.cache.stac import patch_points  # noqa: E402
 from stac_jax.config import StacOptions  # noqa: E402
 from stac_jax.step import DTYPES  # noqa: E402
@@ -187,12 +188,14 @@ def long_loop(rng: np.random.Generator, config, num_frames: int, loops: float) -
     return out, float(np.rad2deg(abs(step)))
 
 
-def make_long_stream(seed: int, frames: int, height: int, width: int, loops: float) -> LongStream:
-    """A held-out scene of the training generator with a `loops`-times orbit (deterministic in its arguments)."""
+def make_long_stream(seed: int, frames: int, height: int, width: int, loops: float,
+                     pattern: TexturePattern = SAMPLE_PATTERN) -> LongStream:
+    """A held-out scene of the training generator with a `loops`-times orbit (deterministic in its arguments;
+    `pattern`: the surfaces' texture, the room and path being the same for either)."""
     if synth.split_of(seed) is not synth.Split.HELD_OUT:
         raise ValueError(f"scene seed {seed} is in the training split; held-out seeds start at {synth.HELD_OUT_START}")
     rng = np.random.default_rng([seed, 0x5EC, 0x100])
-    config = synth.random_scene_config(rng, seed)
+    config = synth.random_scene_config(rng, seed, pattern)
     scene = Scene(config)
     for _ in range(32):
         c2w, step_deg = long_loop(rng, config, frames, loops)
@@ -576,7 +579,8 @@ def equal_total_window(runs: dict, frame_bytes: int) -> int | None:
 
 def run_config(args) -> dict:
     return dict(checkpoint=os.path.abspath(args.checkpoint), frames=args.frames, loops=args.loops,
-                height=args.height, width=args.width, scene_seed=args.scene_seed, dtype=args.dtype,
+                height=args.height, width=args.width, texture=args.texture, scene_seed=args.scene_seed,
+                dtype=args.dtype,
                 recon_frame_stride=args.recon_frame_stride, recon_pixel_stride=args.recon_pixel_stride,
                 revisit_frames=args.revisit_frames, **({"stac_options": args.stac_option} if args.stac_option else {}))
 
@@ -599,7 +603,8 @@ def main(argv=None) -> dict:
     runs = results["runs"]
     seeds = [args.scene_seed + i for i in range(args.scenes)]
     t0 = time.perf_counter()
-    streams = {s: make_long_stream(s, args.frames, args.height, args.width, args.loops) for s in seeds}
+    streams = {s: make_long_stream(s, args.frames, args.height, args.width, args.loops, TexturePattern(args.texture))
+               for s in seeds}
     step_deg = next(iter(streams.values())).step_deg
     print(f"rendered {len(seeds)} scene(s) x {args.frames} frames at {args.height}x{args.width} in "
           f"{time.perf_counter() - t0:.1f} s; {args.loops} loops, {step_deg:.2f}°/frame (training: 3–60°)")
@@ -666,6 +671,8 @@ def parse_args(argv=None):
                     help="first scene seed (held out: >= 10**6)")
     ap.add_argument("--height", type=int, default=112)
     ap.add_argument("--width", type=int, default=112)
+    ap.add_argument("--texture", choices=[p.value for p in TexturePattern], default=SAMPLE_PATTERN.value,
+                    help="the rooms' surface texture (default: the shipped model's training rooms)")
     ap.add_argument("--policies", type=lambda s: ([p for p in POLICIES if p.name not in DIAGNOSTIC_WINDOWS]
                                                   if s == "all" else parse_policies(s)),
                     default=[p for p in POLICIES if p.name not in DIAGNOSTIC_WINDOWS],

@@ -132,6 +132,16 @@ def test_bad_arguments_are_refused():
         qvm.make_long_stream(5, 4, 28, 28, 1.0)
 
 
+def test_long_stream_texture_changes_the_surfaces_only():
+    from stac_jax.eval.synthetic.scene import TexturePattern
+    periodic = qvm.make_long_stream(1_000_000, 3, 28, 28, 1.0, TexturePattern.PERIODIC)
+    noise = qvm.make_long_stream(1_000_000, 3, 28, 28, 1.0, TexturePattern.NOISE)
+    np.testing.assert_array_equal(periodic.c2w, noise.c2w)
+    np.testing.assert_array_equal(periodic.depth, noise.depth)
+    assert np.abs(periodic.frames.astype(int) - noise.frames.astype(int)).mean() > 5
+    assert qvm.parse_args([]).texture == qvm.SAMPLE_PATTERN.value  # the shipped model's rooms by default
+
+
 def test_scene_bootstrap_interval():
     # two scenes: a resample is (a, a), (a, b), (b, a) or (b, b) with chances 1/4, 1/2, 1/4, so the 5% and 95%
     # quantiles are the all-a and all-b ratios
