@@ -6,7 +6,7 @@ as a percentage of the path (Sim(3)), point Acc — for one or more checkpoints,
 
 Sequences: `make_sequence` of the held-out seeds HELD_OUT_START + 2000 + i (never drawn in training; not the
 sample, not tests/test_demo.py's OTHER_SEED), at the model's training size, with the sample's texture and camera
-steps unless told (`stac_jax.sample.SAMPLE_PATTERN`, `SAMPLE_MAX_STEP_DEG`: the shipped model's training rooms), streamed with the full cache in
+steps unless told (`stac_jax.sample.SAMPLE_PATTERN`, `SAMPLE_MAX_STEP_DEG`), streamed with the full cache in
 chunks of 1 (the training forward's causality). The same scoring as `stac-jax reconstruct` (`ground_truth.score`).
 Writes bench/out/heldout_quality.json (means and medians per checkpoint, and every sequence's numbers).
 """

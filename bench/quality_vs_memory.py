@@ -672,7 +672,7 @@ def parse_args(argv=None):
     ap.add_argument("--height", type=int, default=112)
     ap.add_argument("--width", type=int, default=112)
     ap.add_argument("--texture", choices=[p.value for p in TexturePattern], default=SAMPLE_PATTERN.value,
-                    help="the rooms' surface texture (default: the shipped model's training rooms)")
+                    help="the rooms' surface texture (default: the sample's, stac_jax.sample.SAMPLE_PATTERN)")
     ap.add_argument("--policies", type=lambda s: ([p for p in POLICIES if p.name not in DIAGNOSTIC_WINDOWS]
                                                   if s == "all" else parse_policies(s)),
                     default=[p for p in POLICIES if p.name not in DIAGNOSTIC_WINDOWS],

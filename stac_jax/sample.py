@@ -33,8 +33,10 @@ MODEL_DIR = os.path.join(ASSETS, "small_synthetic")
 SAMPLE_SEED = 1_000_506  # held out (>= HELD_OUT_START)
 SAMPLE_FRAMES = 16  # 4 chunks of 4 (STAC's default chunk)
 SAMPLE_SIZE = 112  # the shipped model's training frame size (H = W)
-SAMPLE_PATTERN = TexturePattern.PERIODIC  # the surfaces' texture of the shipped model's training rooms
-SAMPLE_MAX_STEP_DEG = 60.0  # the largest camera step per frame of its training paths (`random_loop`)
+# the held-out rooms the shipped model is shown and judged on (the sample, bench/heldout_quality.py,
+# bench/quality_vs_memory.py): the surfaces' texture and the largest camera step per frame (`random_loop`)
+SAMPLE_PATTERN = TexturePattern.PERIODIC
+SAMPLE_MAX_STEP_DEG = 60.0
 MAX_MODEL_BYTES = 40 * 2**20
 
 

@@ -139,7 +139,7 @@ def test_long_stream_texture_changes_the_surfaces_only():
     np.testing.assert_array_equal(periodic.c2w, noise.c2w)
     np.testing.assert_array_equal(periodic.depth, noise.depth)
     assert np.abs(periodic.frames.astype(int) - noise.frames.astype(int)).mean() > 5
-    assert qvm.parse_args([]).texture == qvm.SAMPLE_PATTERN.value  # the shipped model's rooms by default
+    assert qvm.parse_args([]).texture == qvm.SAMPLE_PATTERN.value  # the sample's rooms by default
 
 
 def test_scene_bootstrap_interval():
