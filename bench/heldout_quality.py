@@ -45,13 +45,15 @@ def evaluate(model, seeds, frames: int, size: int, pattern: TexturePattern = SAM
         cam = err["camera"]
         rows.append(dict(seed=seed, abs_rel=err["depth"]["abs_rel"], delta_125=err["depth"]["delta_125"],
                          ate_percent=cam.get("ate_percent", float("nan")), ate_m=cam.get("ate_m", float("nan")),
+                         ate_no_motion_percent=(100.0 * cam["ate_no_motion_m"] / cam["path_length_m"]
+                                                if cam["path_length_m"] > 0 else float("nan")),
                          rpe_rot_deg=cam.get("rpe_rot_deg", float("nan")),
                          acc_m=err["points"].get("acc_m", float("nan"))))
     return rows
 
 
 def summarise(rows: list[dict]) -> dict:
-    keys = ("abs_rel", "delta_125", "ate_percent", "ate_m", "rpe_rot_deg", "acc_m")
+    keys = ("abs_rel", "delta_125", "ate_percent", "ate_no_motion_percent", "ate_m", "rpe_rot_deg", "acc_m")
     return {**{f"{k}_mean": float(np.nanmean([r[k] for r in rows])) for k in keys},
             **{f"{k}_median": float(np.nanmedian([r[k] for r in rows])) for k in keys}}
 
@@ -76,7 +78,7 @@ def main() -> None:
         s = results[path]["summary"]
         print(f"{path}: AbsRel {s['abs_rel_mean']:.3f} (median {s['abs_rel_median']:.3f})  "
               f"delta<1.25 {s['delta_125_mean']:.3f}  ATE {s['ate_percent_mean']:.1f}% (median "
-              f"{s['ate_percent_median']:.1f}%)  RPE rot {s['rpe_rot_deg_mean']:.2f} deg  Acc {s['acc_m_mean']:.3f} m",
+              f"{s['ate_percent_median']:.1f}%; no motion {s['ate_no_motion_percent_mean']:.1f}%)  RPE rot {s['rpe_rot_deg_mean']:.2f} deg  Acc {s['acc_m_mean']:.3f} m",
               flush=True)
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
     tmp = args.out + ".tmp"

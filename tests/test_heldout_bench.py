@@ -20,6 +20,6 @@ def test_heldout_bench_scores_held_out_seeds_only():
     rows = hq.evaluate(model, [hq.FIRST_SEED], frames=4, size=model.config.img_size)
     assert len(rows) == 1 and rows[0]["seed"] == hq.FIRST_SEED
     summary = hq.summarise(rows)
-    for key in ("abs_rel", "delta_125", "ate_percent", "acc_m"):
+    for key in ("abs_rel", "delta_125", "ate_percent", "ate_no_motion_percent", "acc_m"):
         assert np.isfinite(summary[f"{key}_mean"]), key
     assert 0.0 < summary["abs_rel_mean"] < 1.0 and 0.0 <= summary["delta_125_mean"] <= 1.0
