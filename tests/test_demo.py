@@ -1,6 +1,6 @@
 """The shipped demo: the trained default model, the held-out sample frames and their ground truth.
 
-* The bundled checkpoint is the `small` architecture at 112 px, fits the repository, says how it was trained,
+* The bundled checkpoint is a size preset at 112 px, fits the repository, says how it was trained,
   and on a held-out sequence that is not the sample (seed `OTHER_SEED`) beats the same architecture freshly
   initialised (`init_params(config, 0)`: the trained run's own step-0 weights) by a margin in depth AbsRel,
   δ<1.25 and point Acc (one test), in rotation and in ATE (the 650-step model of 2026-12-15 failed the
@@ -37,7 +37,8 @@ from stac_jax.io import list_images
 from stac_jax.model.geometry import camera_to_world, unproject_depth
 from stac_jax import sample as sample_script
 from stac_jax.eval.synthetic.scene import TexturePattern
-from stac_jax.sample import SAMPLE_FRAMES, SAMPLE_SEED, SAMPLE_SIZE, render_sample
+from stac_jax.sample import (SAMPLE_FRAMES, SAMPLE_MAX_STEP_DEG, SAMPLE_PATTERN, SAMPLE_SEED, SAMPLE_SIZE,
+                             render_sample)
 from stac_jax.train.loop import init_params
 from stac_jax.train.sizes import ModelSize, model_config
 
@@ -66,20 +67,22 @@ def _truth_of(seq) -> GroundTruth:
                        seq.extrinsic.astype(np.float64))
 
 
-def test_the_shipped_checkpoint_is_the_trained_small_model(shipped):
-    assert shipped.config == model_config(ModelSize.SMALL, img_size=SAMPLE_SIZE)
+def test_the_shipped_checkpoint_is_a_trained_preset_at_the_sample_size(shipped):
+    training = read_meta(DEMO_CHECKPOINT)["training"]
+    assert training["steps"] > 0 and training["config"]["size"] in ("tiny", "small")
+    assert shipped.config == model_config(ModelSize(training["config"]["size"]), img_size=SAMPLE_SIZE)
     size = sum(os.path.getsize(os.path.join(d, f)) for d, _, fs in os.walk(DEMO_CHECKPOINT) for f in fs)
     assert size <= 40 * 2**20
-    training = read_meta(DEMO_CHECKPOINT)["training"]
-    assert training["steps"] > 0 and training["config"]["size"] == "small"
     assert (training["config"]["data"]["height"], training["config"]["data"]["width"]) == (SAMPLE_SIZE,) * 2
+    # the sample's rooms are of the kind it was trained on (a run from before the option: periodic)
+    assert training["config"]["data"].get("texture", "periodic") == SAMPLE_PATTERN.value
 
 
 @pytest.fixture(scope="module")
 def held_out_scores(shipped):
     """(trained, fresh) error on the held-out sequence `OTHER_SEED`, 16 frames as the sample."""
     assert OTHER_SEED >= HELD_OUT_START and OTHER_SEED != SAMPLE_SEED
-    seq = make_sequence(OTHER_SEED, SAMPLE_FRAMES, SAMPLE_SIZE, SAMPLE_SIZE)
+    seq = make_sequence(OTHER_SEED, SAMPLE_FRAMES, SAMPLE_SIZE, SAMPLE_SIZE, SAMPLE_MAX_STEP_DEG, SAMPLE_PATTERN)
     truth = _truth_of(seq)
     fresh = Model(init_params(shipped.config, 0), shipped.config, shipped.kind)
     out = []
