@@ -1,6 +1,6 @@
 """What a trained model's camera head predicts on held-out training-distribution sequences, against baselines.
 
-    PYTHONPATH=. python bench/train_camera_diagnosis.py --checkpoint stac_jax/assets/small_synthetic --sequences 24
+    PYTHONPATH=. python bench/train_camera_diagnosis.py --checkpoint stac_jax/assets/synthetic_model --sequences 24
 
 For each held-out sequence (data.py's normalisation: first camera = identity, mean point distance 1) the training
 forward's pose encoding is compared with the ground truth, per frame index: the L1 of translation and quaternion
@@ -38,7 +38,7 @@ def rot_deg(qa, qb):
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--checkpoint", default="stac_jax/assets/small_synthetic")
+    ap.add_argument("--checkpoint", default="stac_jax/assets/synthetic_model")
     ap.add_argument("--sequences", type=int, default=24)
     ap.add_argument("--frames", type=int, default=8)
     ap.add_argument("--size", type=int, default=112)

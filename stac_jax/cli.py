@@ -7,7 +7,7 @@ import sys
 
 ASSETS = os.path.join(os.path.dirname(__file__), "assets")
 DEMO_FRAMES = os.path.join(ASSETS, "sample_frames")  # 16 frames of a held-out synthetic room + ground_truth.npz
-DEMO_CHECKPOINT = os.path.join(ASSETS, "small_synthetic")  # the trained small Causal-VGGT (docs/TRAINING.md)
+DEMO_CHECKPOINT = os.path.join(ASSETS, "synthetic_model")  # the trained Causal-VGGT (docs/TRAINING.md)
 TINY_CHECKPOINT = os.path.join(ASSETS, "tiny_stream3r")  # the random upstream tiny model (parity fixture)
 TINY_FRAMES = os.path.join(ASSETS, "tiny_frames")  # 8 frames of 56x70: quick runs of the tiny model
 

@@ -2,13 +2,14 @@
 
     python -m stac_jax.sample frames                 # re-render stac_jax/assets/sample_frames/ (deterministic)
     python -m stac_jax.sample model EXPORT_DIR       # copy a trained export (stac_jax.train's final/) into
-                                                     # stac_jax/assets/small_synthetic/, the default model
+                                                     # stac_jax/assets/synthetic_model/, the default model
     python -m stac_jax.sample readme out/demo/stats.json   # quote that run's error in README.md (from a checkout)
 
 The sample is `SAMPLE_FRAMES` frames of the randomised synthetic room of seed `SAMPLE_SEED`
 (`stac_jax.eval.synthetic.training.make_sequence`), a held-out seed (>= 10**6: never drawn in training), at
 the model's training size. It was chosen by looking at the scenes, not at the model's error on them: a room
-with several boxes and a camera turning ~14 degrees per frame (about 220 degrees round the room in 16 frames).
+with several boxes; with the noise texture and camera steps <= 30 degrees (SAMPLE_PATTERN, SAMPLE_MAX_STEP_DEG)
+the camera turns ~9 degrees per frame (about 140 degrees round the room in 16 frames, a 5.5 m path).
 `ground_truth.npz` next to the PNGs is its exact ground truth (`stac_jax.ground_truth`), so
 `stac-jax reconstruct` on the sample prints its own error.
 """
@@ -29,14 +30,14 @@ from stac_jax.ground_truth import FILE_NAME, save_ground_truth
 
 ASSETS = os.path.join(os.path.dirname(__file__), "assets")
 SAMPLE_DIR = os.path.join(ASSETS, "sample_frames")
-MODEL_DIR = os.path.join(ASSETS, "small_synthetic")
+MODEL_DIR = os.path.join(ASSETS, "synthetic_model")
 SAMPLE_SEED = 1_000_506  # held out (>= HELD_OUT_START)
 SAMPLE_FRAMES = 16  # 4 chunks of 4 (STAC's default chunk)
 SAMPLE_SIZE = 112  # the shipped model's training frame size (H = W)
 # the held-out rooms the shipped model is shown and judged on (the sample, bench/heldout_quality.py,
 # bench/quality_vs_memory.py): the surfaces' texture and the largest camera step per frame (`random_loop`)
-SAMPLE_PATTERN = TexturePattern.PERIODIC
-SAMPLE_MAX_STEP_DEG = 60.0
+SAMPLE_PATTERN = TexturePattern.NOISE
+SAMPLE_MAX_STEP_DEG = 30.0
 MAX_MODEL_BYTES = 40 * 2**20
 
 
