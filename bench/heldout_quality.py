@@ -78,7 +78,8 @@ def main() -> None:
         s = results[path]["summary"]
         print(f"{path}: AbsRel {s['abs_rel_mean']:.3f} (median {s['abs_rel_median']:.3f})  "
               f"delta<1.25 {s['delta_125_mean']:.3f}  ATE {s['ate_percent_mean']:.1f}% (median "
-              f"{s['ate_percent_median']:.1f}%; no motion {s['ate_no_motion_percent_mean']:.1f}%)  RPE rot {s['rpe_rot_deg_mean']:.2f} deg  Acc {s['acc_m_mean']:.3f} m",
+              f"{s['ate_percent_median']:.1f}%; no motion {s['ate_no_motion_percent_mean']:.1f}%)  "
+              f"RPE rot {s['rpe_rot_deg_mean']:.2f} deg  Acc {s['acc_m_mean']:.3f} m",
               flush=True)
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
     tmp = args.out + ".tmp"

@@ -23,3 +23,21 @@ def test_heldout_bench_scores_held_out_seeds_only():
     for key in ("abs_rel", "delta_125", "ate_percent", "ate_no_motion_percent", "acc_m"):
         assert np.isfinite(summary[f"{key}_mean"]), key
     assert 0.0 < summary["abs_rel_mean"] < 1.0 and 0.0 <= summary["delta_125_mean"] <= 1.0
+
+
+def test_heldout_bench_renders_the_texture_and_camera_steps_it_is_told(monkeypatch):
+    from stac_jax.eval.synthetic.scene import TexturePattern
+    asked = []
+
+    def refuse(*args):  # record what evaluate asks for, then stop before any model runs
+        asked.append(args)
+        raise StopIteration
+
+    monkeypatch.setattr(hq, "make_sequence", refuse)
+    for pattern, step in ((TexturePattern.PERIODIC, 60.0), (TexturePattern.NOISE, 20.0)):
+        try:
+            hq.evaluate(None, [hq.FIRST_SEED], 3, 28, pattern, step)
+        except StopIteration:
+            pass
+    assert [a[-2:] for a in asked] == [(60.0, TexturePattern.PERIODIC), (20.0, TexturePattern.NOISE)]
+    assert hq.evaluate.__defaults__ == (hq.SAMPLE_PATTERN, hq.SAMPLE_MAX_STEP_DEG)  # the sample's rooms by default
