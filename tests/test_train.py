@@ -529,3 +529,52 @@ def test_texture_reaches_the_data_from_the_cli_and_round_trips_the_run_config():
         is TexturePattern.PERIODIC
     with pytest.raises(SystemExit):
         build_parser().parse_args(["--out", "x", "--steps", "1", "--texture", "marble"])
+
+
+def test_sign_invariant_rotation_loss_takes_the_nearer_of_q_and_minus_q():
+    rng = np.random.default_rng(7)
+    quat = rng.normal(size=(2, 5, 4))  # [B, S, 4] raw head outputs
+    gt = rng.normal(size=(2, 5, 4))
+    gt /= np.linalg.norm(gt, axis=-1, keepdims=True)
+    gt *= np.sign(gt[..., 3:4])  # w >= 0, as data.py writes it
+    signed = losses.RotationLoss.SIGNED
+    invariant = losses.RotationLoss.SIGN_INVARIANT
+    q, g = jnp.asarray(quat, jnp.float32), jnp.asarray(gt, jnp.float32)
+    np.testing.assert_allclose(float(losses.rotation_loss(q, g, signed)), np.abs(quat - gt).mean(), rtol=1e-6)
+    per_frame = np.minimum(np.abs(quat - gt).sum(-1), np.abs(quat + gt).sum(-1))  # plain reference
+    np.testing.assert_allclose(float(losses.rotation_loss(q, g, invariant)), per_frame.mean() / 4, rtol=1e-6)
+    # the same rotation written with the other sign: no loss for the invariant term, a large one for VGGT's
+    assert float(losses.rotation_loss(-g, g, invariant)) == 0.0
+    assert float(losses.rotation_loss(-g, g, signed)) > 0.3
+    # a camera just either side of 180 degrees about z: targets (0,0,±1,ε) written as w >= 0 are far apart
+    # for the signed term and near for the invariant one
+    eps = 0.02
+    before, after = np.array([0, 0, 1, eps]), np.array([0, 0, -1, eps])
+    before, after = (jnp.asarray(x / np.linalg.norm(x), jnp.float32)[None, None] for x in (before, after))
+    assert float(losses.rotation_loss(before, after, invariant)) < 0.02 < 0.4 < float(
+        losses.rotation_loss(before, after, signed))
+    # it reaches camera_loss: a prediction of -q costs only the translation and FoV terms there
+    pose = jnp.asarray(rng.normal(size=(2, 5, 9)), jnp.float32).at[..., 7:].set(1.0)
+    flipped = pose.at[..., 3:7].set(-pose[..., 3:7])
+    cfg = losses.LossConfig(rotation_loss="sign_invariant")
+    assert cfg.rotation_loss is invariant
+    assert float(losses.camera_loss(flipped[None], pose, cfg)["R"]) == 0.0
+    assert float(losses.camera_loss(flipped[None], pose, losses.LossConfig())["R"]) > 0.3
+    grad = jax.grad(lambda x: losses.camera_loss(x, pose, cfg)["camera"])(flipped[None] * 1.1)
+    assert np.isfinite(np.asarray(grad)).all() and np.any(np.asarray(grad[..., 3:7]) != 0)
+    with pytest.raises(ValueError, match="RotationLoss"):
+        losses.LossConfig(rotation_loss="euler")
+
+
+def test_rotation_loss_reaches_the_config_from_the_cli_and_round_trips_the_run_config():
+    base = ["--out", "x", "--steps", "1"]
+    assert config_from_args(build_parser().parse_args(base)).loss.rotation_loss is losses.RotationLoss.SIGNED
+    cfg = config_from_args(build_parser().parse_args(base + ["--rotation-loss", "sign_invariant"]))
+    assert cfg.loss.rotation_loss is losses.RotationLoss.SIGN_INVARIANT
+    saved = json.loads(json.dumps(cfg.to_dict()))  # what train_config.json holds
+    assert saved["loss"]["rotation_loss"] == "sign_invariant" and TrainConfig.from_dict(saved) == cfg
+    old = CFG.to_dict()
+    del old["loss"]["rotation_loss"]  # a run directory written before the option: VGGT's signed term
+    assert TrainConfig.from_dict(old).loss.rotation_loss is losses.RotationLoss.SIGNED
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(base + ["--rotation-loss", "euler"])

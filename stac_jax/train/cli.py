@@ -15,7 +15,7 @@ from stac_jax.eval.synthetic.scene import TexturePattern
 from stac_jax.train.data import SCALE_FROM, DataConfig
 from stac_jax.train.forward import METHODS
 from stac_jax.train.loop import DTYPES, TrainConfig, Trainable, train
-from stac_jax.train.losses import LossConfig
+from stac_jax.train.losses import LossConfig, RotationLoss
 from stac_jax.train.optim import OptimConfig
 from stac_jax.train.sizes import ModelSize
 
@@ -43,6 +43,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="weight of the camera (pose encoding) loss against depth and points (1 each)")
     p.add_argument("--focal-weight", type=float, default=LossConfig.focal_weight,
                    help="weight of the FoV term inside the camera loss (translation and rotation: 1)")
+    p.add_argument("--rotation-loss", default=RotationLoss.SIGNED.value, choices=[r.value for r in RotationLoss],
+                   help="the camera loss's quaternion term: L1 to the w >= 0 quaternion (VGGT's), or to the nearer "
+                        "of q and -q (no jump where the camera passes 180 degrees from the first frame)")
     p.add_argument("--match-weight", type=float, default=0.0,
                    help="weight of the correspondence loss on one global-attention head (train/matching.py); 0: off")
     p.add_argument("--flow-weight", type=float, default=0.0,
@@ -96,7 +99,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
                       flow_weight=args.flow_weight, flow_layer=args.flow_layer,
                       match_head=args.match_head, match_moved_only=args.match_moved_only,
                       match_radius=args.match_radius, contrast_weight=args.contrast_weight,
-                      contrast_temperature=args.contrast_temperature)
+                      contrast_temperature=args.contrast_temperature,
+                      rotation_loss=RotationLoss(args.rotation_loss))
     return TrainConfig(size=ModelSize(args.model_size),
                        data=DataConfig(batch=args.batch, frames=args.frames, height=args.height, width=args.width,
                                        seed=args.data_seed, scale_from=args.scale_from,

@@ -131,6 +131,7 @@ class TrainConfig:
         d["pos_embed_init"] = self.pos_embed_init.value
         d["trainable"] = self.trainable.value
         d["data"]["texture"] = self.data.texture.value
+        d["loss"]["rotation_loss"] = self.loss.rotation_loss.value
         return d
 
     @classmethod

@@ -15,18 +15,31 @@ and a FoV output pushed negative once stayed dead for the whole 2700-step run; o
 the activated one wherever the output is positive and pulls a negative one back. Weights (VGGT's training config): camera 5, depth 1, points 1,
 γ = 1, α = 0.2. Ground truth is normalised in `data.py` (first camera frame, mean point distance 1).
 
+The rotation term (`RotationLoss`): VGGT's is the L1 distance to the ground-truth quaternion written with w >= 0
+(`signed`). q and −q are the same rotation, and the w >= 0 form jumps from q to −q where a camera turns through
+180° from the first frame, so a path that passes that point has a target that jumps while the view does not.
+`sign_invariant` takes per frame the nearer of q and −q: min(|q̂ − q|₁, |q̂ + q|₁) (docs/TRAINING.md, session 18).
+
 Shape letters: `B` batch, `S` frames, `H`, `W` rows/cols, `N` = B·S.
 """
 from __future__ import annotations
 
 import dataclasses
+import enum
 
 import jax.numpy as jnp
 
+from stac_jax.config import as_enum
 from stac_jax.model.camera_head import activate_pose
 
 F32 = jnp.float32
 CLAMP = 100.0
+
+
+class RotationLoss(str, enum.Enum):
+    """The camera loss's quaternion term (module docstring)."""
+    SIGNED = "signed"  # L1 to the w >= 0 quaternion (VGGT's)
+    SIGN_INVARIANT = "sign_invariant"  # L1 to the nearer of q and −q
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,6 +62,7 @@ class LossConfig:
     flow_layer: int = -1  # the aggregator layer whose output the flow loss reads; -1: match_layer
     contrast_weight: float = 0.0  # weight of the contrastive loss on that layer's input tokens (matching.contrast_loss)
     contrast_temperature: float = 0.1
+    rotation_loss: RotationLoss = RotationLoss.SIGNED  # the quaternion term (RotationLoss)
 
     @property
     def uses_matches(self) -> bool:
@@ -61,6 +75,7 @@ class LossConfig:
         return self.match_layer if self.flow_layer == -1 else self.flow_layer
 
     def __post_init__(self):
+        object.__setattr__(self, "rotation_loss", as_enum(RotationLoss, self.rotation_loss))
         for name in ("camera_weight", "depth_weight", "point_weight", "focal_weight", "match_weight", "flow_weight",
                      "contrast_weight"):
             value = getattr(self, name)
@@ -114,6 +129,16 @@ def regression_loss(pred, gt, mask, conf, cfg: LossConfig) -> dict:
     return {"conf": _masked_mean(conf_term, mask), "reg": _masked_mean(err, mask), "grad": grad / cfg.grad_scales}
 
 
+def rotation_loss(quat, gt_quat, kind: RotationLoss):
+    """quat, gt_quat [B, S, 4] -> the mean L1 distance per component, to gt_quat (`signed`) or, per frame, to the
+    nearer of gt_quat and −gt_quat (`sign_invariant`)."""
+    if kind is RotationLoss.SIGNED:
+        return jnp.mean(jnp.abs(quat - gt_quat))
+    to_q = jnp.sum(jnp.abs(quat - gt_quat), axis=-1)  # [B, S]
+    to_minus_q = jnp.sum(jnp.abs(quat + gt_quat), axis=-1)
+    return jnp.mean(jnp.minimum(to_q, to_minus_q)) / quat.shape[-1]
+
+
 def camera_loss(pose_iters, gt_pose, cfg: LossConfig) -> dict:
     """pose_iters [It, B, S, 9] pre-activation pose after each iteration, gt_pose [B, S, 9] ->
     {'T', 'R', 'FL'} of the last iteration (activated, as the model outputs it) and 'camera' (the weighted sum)."""
@@ -126,7 +151,7 @@ def camera_loss(pose_iters, gt_pose, cfg: LossConfig) -> dict:
         act = activate_pose(pose_iters[k])
         fov = pose_iters[k][..., 7:] if cfg.fov_on_raw else act[..., 7:]
         lt = jnp.mean(jnp.minimum(jnp.abs(act[..., :3] - gt_pose[..., :3]), CLAMP))
-        lr = jnp.mean(jnp.abs(act[..., 3:7] - gt_pose[..., 3:7]))
+        lr = rotation_loss(act[..., 3:7], gt_pose[..., 3:7], cfg.rotation_loss)
         lf = jnp.mean(jnp.abs(fov - gt_pose[..., 7:]))
         total = total + weight * (lt + lr + cfg.focal_weight * lf)
         last = (lt, lr, jnp.mean(jnp.abs(act[..., 7:] - gt_pose[..., 7:])))
