@@ -578,3 +578,21 @@ def test_rotation_loss_reaches_the_config_from_the_cli_and_round_trips_the_run_c
     assert TrainConfig.from_dict(old).loss.rotation_loss is losses.RotationLoss.SIGNED
     with pytest.raises(SystemExit):
         build_parser().parse_args(base + ["--rotation-loss", "euler"])
+
+
+def test_a_run_written_before_an_option_existed_resumes_as_its_default(tmp_path):
+    from stac_jax.train.loop import _prepare_out
+
+    out = tmp_path / "run"
+    out.mkdir()
+    old = CFG.to_dict()
+    del old["loss"]["rotation_loss"]  # train_config.json of a run made before --rotation-loss
+    (out / "train_config.json").write_text(json.dumps(old))
+    _prepare_out(out, CFG, resume=True)  # reads as the signed default: the same run
+    assert json.loads((out / "train_config.json").read_text()) == old  # and the run's file is left as it was
+    changed = dataclasses.replace(CFG, loss=dataclasses.replace(CFG.loss, rotation_loss="sign_invariant"))
+    with pytest.raises(ValueError, match=r"differs in \['loss'\]"):
+        _prepare_out(out, changed, resume=True)
+    (out / "train_config.json").write_text(json.dumps({**old, "no_such_option": 1}))
+    with pytest.raises(ValueError, match="not a run config"):
+        _prepare_out(out, CFG, resume=True)

@@ -286,9 +286,13 @@ def _prepare_out(out: Path, cfg: TrainConfig, resume: bool) -> None:
             raise FileExistsError(f"{out} is not empty; pass --resume to continue the run in it")
         if not cfg_path.is_file():
             raise ValueError(f"cannot resume in {out}: no train_config.json (not a training directory)")
-        old = json.loads(cfg_path.read_text())
-        if old != cfg.to_dict():
-            diff = sorted(k for k in set(old) | set(cfg.to_dict()) if old.get(k) != cfg.to_dict().get(k))
+        try:  # through TrainConfig, so a run written before an option existed reads as that option's default
+            saved = TrainConfig.from_dict(json.loads(cfg_path.read_text()))
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"cannot resume in {out}: its train_config.json is not a run config ({e})") from None
+        if saved != cfg:
+            old, new = saved.to_dict(), cfg.to_dict()
+            diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
             raise ValueError(f"cannot resume in {out}: the run's config differs in {diff}")
     out.mkdir(parents=True, exist_ok=True)
     if not cfg_path.is_file():
