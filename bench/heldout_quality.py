@@ -2,9 +2,9 @@
 as a percentage of the path (Sim(3)), point Acc — for one or more checkpoints, side by side on the same sequences.
 
     PYTHONPATH=. python bench/heldout_quality.py [--checkpoint DIR ...] [--sequences 24] [--frames 16]
-        [--texture periodic|noise] [--max-step-deg 60]
+        [--first-seed 1002000] [--texture periodic|noise] [--max-step-deg 60]
 
-Sequences: `make_sequence` of the held-out seeds HELD_OUT_START + 2000 + i (never drawn in training; not the
+Sequences: `make_sequence` of the held-out seeds HELD_OUT_START + 2000 + i by default (never drawn in training; not the
 sample, not tests/test_demo.py's OTHER_SEED), at the model's training size, with the sample's texture and camera
 steps unless told (`stac_jax.sample.SAMPLE_PATTERN`, `SAMPLE_MAX_STEP_DEG`), streamed with the full cache in
 chunks of 1 (the training forward's causality). The same scoring as `stac-jax reconstruct` (`ground_truth.score`).
@@ -27,6 +27,13 @@ from stac_jax.sample import SAMPLE_MAX_STEP_DEG, SAMPLE_PATTERN
 
 FIRST_SEED = HELD_OUT_START + 2000
 TARGETS = {"abs_rel": 0.10, "delta_125": 0.90, "ate_percent": 5.0}
+
+
+def held_out_seeds(first: int, count: int) -> list[int]:
+    """The `count` consecutive seeds from `first`; refused if any of them is a training seed."""
+    if first < HELD_OUT_START:
+        raise ValueError(f"--first-seed {first} is a training seed (the held-out seeds start at {HELD_OUT_START})")
+    return [first + i for i in range(count)]
 
 
 def _truth(seq) -> GroundTruth:
@@ -63,13 +70,18 @@ def main() -> None:
     ap.add_argument("--checkpoint", action="append", default=None, help="stac_jax checkpoint (repeatable; "
                     "default: the shipped model)")
     ap.add_argument("--sequences", type=int, default=24)
+    ap.add_argument("--first-seed", type=int, default=FIRST_SEED,
+                    help=f"seed of the first sequence (default {FIRST_SEED}; a held-out seed, >= {HELD_OUT_START})")
     ap.add_argument("--frames", type=int, default=16)
     ap.add_argument("--texture", choices=[p.value for p in TexturePattern], default=SAMPLE_PATTERN.value)
     ap.add_argument("--max-step-deg", type=float, default=SAMPLE_MAX_STEP_DEG)
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "out", "heldout_quality.json"))
     args = ap.parse_args()
     pattern = TexturePattern(args.texture)
-    seeds = [FIRST_SEED + i for i in range(args.sequences)]
+    try:
+        seeds = held_out_seeds(args.first_seed, args.sequences)
+    except ValueError as err:
+        ap.error(str(err))
     results = {}
     for path in args.checkpoint or [DEMO_CHECKPOINT]:
         model = stac_jax.load(path)

@@ -5,6 +5,7 @@ import os
 import sys
 
 import numpy as np
+import pytest
 
 import stac_jax
 from stac_jax.cli import DEMO_CHECKPOINT
@@ -41,3 +42,9 @@ def test_heldout_bench_renders_the_texture_and_camera_steps_it_is_told(monkeypat
             pass
     assert [a[-2:] for a in asked] == [(60.0, TexturePattern.PERIODIC), (20.0, TexturePattern.NOISE)]
     assert hq.evaluate.__defaults__ == (hq.SAMPLE_PATTERN, hq.SAMPLE_MAX_STEP_DEG)  # the sample's rooms by default
+
+
+def test_heldout_bench_seeds_start_where_asked_and_refuse_training_seeds():
+    assert hq.held_out_seeds(HELD_OUT_START + 5000, 3) == [HELD_OUT_START + 5000 + i for i in range(3)]
+    with pytest.raises(ValueError, match="training seed"):
+        hq.held_out_seeds(HELD_OUT_START - 1, 2)
