@@ -46,6 +46,17 @@ def load_run(path: str, policy: str) -> dict:
     return dict(config={k: config.get(k) for k in STREAM_KEYS}, scenes=runs[policy])
 
 
+def _values(scenes: dict, seeds: list, metric: str) -> list[float]:
+    """`metric` of each scene in `seeds` order; refused if a scene lacks it or it is not finite."""
+    values = []
+    for seed in seeds:
+        value = scenes[seed].get(metric)
+        if value is None or not np.isfinite(float(value)):
+            raise ValueError(f"scene {seed} has no finite {metric} (got {value!r})")
+        values.append(float(value))
+    return values
+
+
 def compare(base: dict, others: list[dict]) -> list[dict]:
     """Each of `others` against `base` on their shared scenes (which must be all of them)."""
     rows = []
@@ -58,14 +69,15 @@ def compare(base: dict, others: list[dict]) -> list[dict]:
         seeds = sorted(base["scenes"])
         row = dict(scenes=seeds)
         for metric in METRICS:
-            numer = [float(other["scenes"][s][metric]) for s in seeds]
-            denom = [float(base["scenes"][s][metric]) for s in seeds]
+            numer, denom = _values(other["scenes"], seeds, metric), _values(base["scenes"], seeds, metric)
+            if min(denom) <= 0:
+                raise ValueError(f"the baseline's {metric} is {min(denom)} on a scene: no ratio to it")
             row[metric] = float(np.mean(numer))
             row[f"{metric}_ratio"] = float(np.mean(numer) / np.mean(denom))
             row[f"{metric}_per_scene_ratio"] = [a / b for a, b in zip(numer, denom)]
             row[f"{metric}_better_scenes"] = int(sum(a < b for a, b in zip(numer, denom)))
         row["acc_ratio_90pct"] = list(bootstrap_ratio_interval(
-            [other["scenes"][s]["acc"] for s in seeds], [base["scenes"][s]["acc"] for s in seeds]))
+            _values(other["scenes"], seeds, "acc"), _values(base["scenes"], seeds, "acc")))
         rows.append(row)
     return rows
 

@@ -26,6 +26,7 @@ from stac_jax.ground_truth import GroundTruth, score
 from stac_jax.sample import SAMPLE_MAX_STEP_DEG, SAMPLE_PATTERN
 
 FIRST_SEED = HELD_OUT_START + 2000
+HELD_OUT_END = 2**31  # seeds are int32 (stac_jax.eval.synthetic.training: [HELD_OUT_START, 2**31) held out)
 TARGETS = {"abs_rel": 0.10, "delta_125": 0.90, "ate_percent": 5.0}
 
 
@@ -33,6 +34,10 @@ def held_out_seeds(first: int, count: int) -> list[int]:
     """The `count` consecutive seeds from `first`; refused if any of them is a training seed."""
     if first < HELD_OUT_START:
         raise ValueError(f"--first-seed {first} is a training seed (the held-out seeds start at {HELD_OUT_START})")
+    if count < 1:
+        raise ValueError(f"--sequences must be >= 1, got {count}")
+    if first + count > HELD_OUT_END:
+        raise ValueError(f"seeds {first}..{first + count - 1} pass the last seed {HELD_OUT_END - 1}")
     return [first + i for i in range(count)]
 
 

@@ -61,6 +61,12 @@ def test_refuses_a_missing_policy_other_scenes_other_streams_and_unreadable_file
     other_stream = write(tmp_path / "c.json", "stac", [(1.0, 1.0, 0.1), (2.0, 1.0, 0.1)], {**CONFIG, "frames": 200})
     with pytest.raises(ValueError, match="different streams"):
         cr.compare(cr.load_run(a, "window8"), [cr.load_run(other_stream, "stac")])
+    nan = write(tmp_path / "d.json", "stac", [(1.0, 1.0, 0.1), (float("nan"), 1.0, 0.1)])
+    with pytest.raises(ValueError, match="no finite acc"):
+        cr.compare(cr.load_run(a, "window8"), [cr.load_run(nan, "stac")])
+    zero = write(tmp_path / "e.json", "window8", [(0.0, 1.0, 0.1), (2.0, 1.0, 0.1)])
+    with pytest.raises(ValueError, match="baseline's acc is 0.0"):
+        cr.compare(cr.load_run(zero, "window8"), [cr.load_run(a, "window8")])
     bad = tmp_path / "bad.json"
     bad.write_text("{not json")
     with pytest.raises(ValueError, match="not a readable"):

@@ -48,3 +48,7 @@ def test_heldout_bench_seeds_start_where_asked_and_refuse_training_seeds():
     assert hq.held_out_seeds(HELD_OUT_START + 5000, 3) == [HELD_OUT_START + 5000 + i for i in range(3)]
     with pytest.raises(ValueError, match="training seed"):
         hq.held_out_seeds(HELD_OUT_START - 1, 2)
+    with pytest.raises(ValueError, match="sequences must be >= 1"):
+        hq.held_out_seeds(HELD_OUT_START, 0)
+    with pytest.raises(ValueError, match="last seed"):
+        hq.held_out_seeds(hq.HELD_OUT_END - 1, 2)
