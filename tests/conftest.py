@@ -1,19 +1,30 @@
-"""Shared test set-up: fast CPU compiles, an opt-in persistent compilation cache, converted fixture checkpoints."""
+"""Shared test set-up: fast CPU compiles, a per-run persistent compilation cache, converted fixture checkpoints."""
 from __future__ import annotations
 
+import atexit
 import os
 import pathlib
+import shutil
+import tempfile
 
 import jax
 
-# The XLA CPU thunk runtime compiles this model ~4x slower on 2 cores; the classic runtime is still available in
-# the JAX line CI pins (0.10.x). Only set on CPU-only JAX 0.10 so newer JAX (GPU machine) never sees the flag.
+# Compiling, not running, is most of the suite's time (tiny models): on CPU-only JAX 0.10 (the line CI pins; newer
+# JAX on the GPU machine never sees these flags) use the classic runtime, which the thunk runtime compiles this
+# model ~4x slower than on 2 cores, and LLVM's -O0, which cuts XLA:CPU's compile time by ~40% (tests/README.md).
 if jax.__version__.startswith("0.10.") and "XLA_FLAGS" not in os.environ:
-    os.environ["XLA_FLAGS"] = "--xla_cpu_use_thunk_runtime=false"
-# A persistent compilation cache only where STAC_JAX_TEST_CACHE names a directory for one (a cache shared with
-# other runs once served entries from other flags and code).
-if os.environ.get("STAC_JAX_TEST_CACHE"):
-    jax.config.update("jax_compilation_cache_dir", os.environ["STAC_JAX_TEST_CACHE"])
+    os.environ["XLA_FLAGS"] = "--xla_cpu_use_thunk_runtime=false --xla_backend_optimization_level=0"
+# A persistent compilation cache in a fresh directory of this run (removed at exit), so that a program compiled by
+# one test module is not compiled again by the next (conftest clears the in-memory caches after each module).
+# STAC_JAX_TEST_CACHE=DIR keeps one in DIR instead; =off runs without. A directory shared with other runs once
+# served entries compiled from other flags and code: share one only between runs of the same checkout.
+_CACHE = os.environ.get("STAC_JAX_TEST_CACHE", "")
+if _CACHE != "off":
+    if not _CACHE:
+        _CACHE = tempfile.mkdtemp(prefix="stac_jax_test_jit_")
+        atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
+        os.environ["STAC_JAX_TEST_CACHE"] = _CACHE  # subprocesses of the tests (test_sharding) share it
+    jax.config.update("jax_compilation_cache_dir", _CACHE)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 import numpy as np  # noqa: E402

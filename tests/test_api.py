@@ -15,7 +15,7 @@ import pytest
 import stac_jax
 from conftest import frames_of
 from stac_jax import CacheConfig, Session
-from stac_jax.session import clear_step_cache
+from stac_jax.session import _jitted_step, clear_step_cache
 
 H, W, T = 56, 70, 4
 FIELDS = ("depth", "world_points", "world_points_conf", "pose_enc", "extrinsic")
@@ -92,14 +92,15 @@ def test_partial_last_chunk_compiles_once_and_equals_unpadded(s3r_model, videos,
     clear_step_cache()
     got, session = session_run(s3r_model, frames, CACHES[name])
     assert session.traces == 1 and [r.index for r in got] == list(range(9))
-    # unpadded reference: two 4-frame chunks, then the 9th frame as a chunk of 1 (a second spec)
+    # unpadded reference: two full 4-frame chunks (through the session's own compiled step: the same program, so
+    # no second compile), then the 9th frame as a chunk of 1 (a second spec, so a step of its own)
     cache = stac_jax.init_cache(s3r_model, CACHES[name], batch=1, chunk=T, height=H, width=W)
-    step = jax.jit(stac_jax.step)
+    step = _jitted_step(cache)
     for k in range(2):
-        _, cache = step(s3r_model.params, cache, frames[None, 4 * k:4 * k + 4])
+        _, cache = step(s3r_model.params, cache, np.float32(frames[None, 4 * k:4 * k + 4]), np.ones((1, T), bool))
     spec = cache.spec
     cache = cache._replace(spec=dataclasses.replace(spec, shape=dataclasses.replace(spec.shape, chunk=1)))
-    out, cache = step(s3r_model.params, cache, frames[None, 8:9])
+    out, cache = step(s3r_model.params, cache, np.float32(frames[None, 8:9]), np.ones((1, 1), bool))
     for field in FIELDS:
         close(getattr(got[8], field), np.asarray(getattr(out, field))[0, 0])
     for a, b in zip(jax.tree.leaves(session.cache), jax.tree.leaves(cache)):

@@ -59,7 +59,7 @@ def test_four_streams_on_four_devices_equal_one_by_one(s3r_checkpoint):
     root = pathlib.Path(__file__).resolve().parents[1]
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu",
                PYTHONPATH=str(root))
-    if os.environ.get("STAC_JAX_TEST_CACHE"):  # the opt-in cache of conftest.py
+    if os.environ.get("STAC_JAX_TEST_CACHE", "off") != "off":  # the per-run cache of conftest.py
         env.update(JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0.5", JAX_COMPILATION_CACHE_DIR=env["STAC_JAX_TEST_CACHE"])
     ref = root / "tests" / "fixtures" / "stream3r_tiny" / "reference.npz"
     proc = subprocess.run([sys.executable, "-c", SCRIPT, str(s3r_checkpoint), str(ref)], env=env,
