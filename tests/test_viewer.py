@@ -109,8 +109,12 @@ def test_view_serves_points_and_cameras_to_a_headless_browser(tmp_path):
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
     try:
         _wait_for_port(port, proc, timeout=30)
-        for budget in (10_000, 20_000, 40_000):  # a loaded machine may need longer for the scene to arrive
-            shot = tmp_path / f"shot_{budget}.png"
+        # a loaded machine may need longer for the scene to arrive: a longer virtual-time budget, then more real
+        # time for the server (a full suite beside another job once needed more than three tries)
+        for attempt, budget in enumerate((10_000, 20_000, 40_000, 40_000, 40_000)):
+            if attempt >= 3:
+                time.sleep(10)
+            shot = tmp_path / f"shot_{attempt}_{budget}.png"
             subprocess.run([chromium, "--headless", "--no-sandbox", "--use-angle=swiftshader",
                             "--enable-unsafe-swiftshader", "--window-size=800,600",
                             f"--virtual-time-budget={budget}", f"--screenshot={shot}", f"http://127.0.0.1:{port}/"],
