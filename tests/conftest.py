@@ -9,9 +9,9 @@ import tempfile
 
 import jax
 
-# Compiling, not running, is most of the suite's time (tiny models): on CPU-only JAX 0.10 (the line CI pins; newer
-# JAX on the GPU machine never sees these flags) use the classic runtime, which the thunk runtime compiles this
-# model ~4x slower than on 2 cores, and LLVM's -O0, which cuts XLA:CPU's compile time by ~40% (tests/README.md).
+# Compiling, not running, is most of the suite's time (tiny models). On CPU-only JAX 0.10 (the line CI pins; newer
+# JAX on the GPU machine never sees these flags): the classic runtime (the thunk runtime compiles this model ~4x
+# slower on 2 cores) and LLVM's -O0 (backend compile time 405 s against 697 s on five test modules: README).
 if jax.__version__.startswith("0.10.") and "XLA_FLAGS" not in os.environ:
     os.environ["XLA_FLAGS"] = "--xla_cpu_use_thunk_runtime=false --xla_backend_optimization_level=0"
 # A persistent compilation cache in a fresh directory of this run (removed at exit), so that a program compiled by
