@@ -3,8 +3,9 @@
     PYTHONPATH=bench:. python bench/compare_runs.py BASE.json:window8 OTHER.json:stac [MORE.json:stac ...] \
         [--label W8 --label STAC ...] [--out bench/out/compare_runs.json]
 
-Each argument names one policy of one result file (`FILE:POLICY`, the policy's name in the file's `runs`). The
-first is the baseline: every other is reported as the ratio of its mean over the baseline's mean for point Acc,
+Each argument names one policy of one result file (`FILE:POLICY`, the policy's name in the file's `runs`), or of
+several files pooled into one set of scenes (`A.json+B.json:POLICY`: their scene seeds must not overlap and their
+streams must be the same; so two 12-loop sets judge a model on 24 loops). The first is the baseline: every other is reported as the ratio of its mean over the baseline's mean for point Acc,
 Comp and depth AbsRel, with the per-scene ratios, the scenes on which it is better (lower), and a 90% paired
 scene-bootstrap interval for the Acc ratio (`quality_vs_memory.bootstrap_ratio_interval`). Refused: a file
 without that policy, and runs whose scene seeds or streams (frames, loops, size, texture, scoring strides) differ
@@ -32,7 +33,10 @@ def parse_spec(text: str) -> tuple[str, str]:
 
 
 def load_run(path: str, policy: str) -> dict:
-    """{"config": the file's stream config, "scenes": {seed: result}} of one policy in one result file."""
+    """{"config": the file's stream config, "scenes": {seed: result}} of one policy in one result file, or in
+    the files of `path` joined by "+", pooled (refused: overlapping scene seeds, different streams)."""
+    if "+" in path:
+        return _pooled([load_run(part, policy) for part in path.split("+")], path)
     try:
         with open(path) as f:
             data = json.load(f)
@@ -44,6 +48,18 @@ def load_run(path: str, policy: str) -> dict:
         raise ValueError(f"{path} has no runs of policy {policy!r} (it has {have})")
     config = data.get("config", {})
     return dict(config={k: config.get(k) for k in STREAM_KEYS}, scenes=runs[policy])
+
+
+def _pooled(parts: list[dict], path: str) -> dict:
+    scenes: dict = {}
+    for part in parts:
+        if part["config"] != parts[0]["config"]:
+            raise ValueError(f"{path}: different streams pooled: {part['config']} against {parts[0]['config']}")
+        shared = sorted(set(scenes) & set(part["scenes"]))
+        if shared:
+            raise ValueError(f"{path}: scene seeds {shared} are in more than one pooled file")
+        scenes.update(part["scenes"])
+    return dict(config=parts[0]["config"], scenes=scenes)
 
 
 def _values(scenes: dict, seeds: list, metric: str) -> list[float]:

@@ -18,9 +18,9 @@ CONFIG = dict(frames=300, loops=3.0, height=112, width=112, texture="noise", rec
               recon_pixel_stride=4, checkpoint="any")
 
 
-def write(path, policy, values, config=CONFIG):
+def write(path, policy, values, config=CONFIG, first_seed=7):
     """A result file whose `policy` has one scene per (acc, comp, abs_rel) triple, seeds 7, 8, ..."""
-    runs = {policy: {str(7 + i): dict(acc=a, comp=c, abs_rel=d) for i, (a, c, d) in enumerate(values)}}
+    runs = {policy: {str(first_seed + i): dict(acc=a, comp=c, abs_rel=d) for i, (a, c, d) in enumerate(values)}}
     with open(path, "w") as f:
         json.dump(dict(config=config, runs=runs), f)
     return str(path)
@@ -73,3 +73,23 @@ def test_refuses_a_missing_policy_other_scenes_other_streams_and_unreadable_file
         cr.load_run(str(bad), "stac")
     with pytest.raises(SystemExit):
         cr.main([f"{a}:window8"])  # nothing to compare with
+
+
+def test_pooled_files_equal_one_file_of_all_their_scenes_and_refuse_overlaps(tmp_path):
+    base = [(1.0, 2.0, 0.2), (3.0, 2.0, 0.4), (2.0, 1.0, 0.3)]
+    other = [(0.5, 1.0, 0.3), (4.5, 2.0, 0.3), (1.0, 3.0, 0.1)]
+    whole = [write(tmp_path / f"{n}.json", p, v) for n, p, v in (("wa", "window8", base), ("wb", "stac", other))]
+    first = [write(tmp_path / f"{n}1.json", p, v[:2]) for n, p, v in (("a", "window8", base), ("b", "stac", other))]
+    second = [write(tmp_path / f"{n}2.json", p, v[2:], first_seed=9)
+              for n, p, v in (("a", "window8", base), ("b", "stac", other))]
+    (expected,) = cr.compare(cr.load_run(whole[0], "window8"), [cr.load_run(whole[1], "stac")])
+    (pooled,) = cr.main([f"{first[0]}+{second[0]}:window8", f"{first[1]}+{second[1]}:stac",
+                         "--out", str(tmp_path / "cmp.json")])
+    for key in ("acc_ratio", "comp_ratio", "abs_rel_ratio", "acc_better_scenes", "acc_ratio_90pct", "scenes"):
+        assert pooled[key] == expected[key], key
+    assert pooled["acc_ratio"] == pytest.approx((6.0 / 3) / (6.0 / 3)) and len(pooled["scenes"]) == 3
+    with pytest.raises(ValueError, match=r"scene seeds \['7', '8'\] are in more than one"):
+        cr.load_run(f"{first[0]}+{first[0]}", "window8")
+    longer = write(tmp_path / "c2.json", "window8", base[2:], {**CONFIG, "frames": 200}, first_seed=9)
+    with pytest.raises(ValueError, match="different streams pooled"):
+        cr.load_run(f"{first[0]}+{longer}", "window8")
