@@ -345,7 +345,7 @@ def test_killed_run_resumes_to_the_uninterrupted_result(tmp_path):
 def test_init_from_starts_at_the_checkpoints_params_and_refuses_another_model(tmp_path):
     first = train(CFG, tmp_path / "first", log=lambda m: None)
     tuned_cfg = TrainConfig(**{**CFG.__dict__, "steps": 1, "init_from": str(first.final),
-                               "data": DataConfig(**{**CFG.data.__dict__, "seed": 100})})
+                               "data": DataConfig(**{**CFG.data.__dict__, "seed": 3})})
     params, _ = fresh_state(tuned_cfg)
     for x, y in zip(jax.tree.leaves(params), jax.tree.leaves(stac_jax.load(first.final).params)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))

@@ -61,7 +61,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--contrast-temperature", type=float, default=0.1)
     p.add_argument("--match-radius", type=int, default=0,
                    help="> 0: the match softmax runs over earlier patches within this many patches of the query's")
-    p.add_argument("--data-seed", type=int, default=0)
+    p.add_argument("--data-seed", type=int, default=0,
+                   help="which block of 50,000 training rooms the run walks (0-19; give each piece of a chain its own)")
     p.add_argument("--max-step-deg", type=float, default=60.0,
                    help="largest camera step per frame of the synthetic paths (3-60 degrees, log-uniform from 3)")
     p.add_argument("--texture", default="periodic", choices=[t.value for t in TexturePattern],

@@ -9,8 +9,10 @@ default (`scale_from="first"`) takes the mean over the first frame's valid point
 before it predicts anything, so the targets of frames [0, k) depend on frames [0, k) only (tested). The unit is
 still "mean point distance ≈ 1", what STAC's voxel size 0.05 is measured in.
 
-The batch of step i is a pure function of (base seed, i): a killed run that resumes at step i sees the same
-data as an uninterrupted one.
+The batch of step i is a pure function of (data seed, i): a killed run that resumes at step i sees the same
+data as an uninterrupted one. Each data seed walks its own block of `SEQUENCES_PER_SEED` training sequences, so
+the pieces of a chain given different seeds train on different rooms (until session 22 the seed only shifted the
+start of one walk: seeds 0–8 saw the same few thousand rooms; seed 0 is unchanged).
 
 Shape letters: `B` batch, `S` frames, `H`, `W` rows/cols.
 """
@@ -45,6 +47,8 @@ class Batch(NamedTuple):
 
 
 SCALE_FROM = ("first", "all")
+SEQUENCES_PER_SEED = 50_000  # data seed s walks sequences [s·50,000, (s + 1)·50,000) of the split, then wraps
+DATA_SEEDS = HELD_OUT_START // SEQUENCES_PER_SEED  # 20 seeds, disjoint blocks that fill the training split
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,7 +57,7 @@ class DataConfig:
     frames: int = 8
     height: int = 112
     width: int = 112
-    seed: int = 0  # base of the deterministic sequence order
+    seed: int = 0  # the data seed: which block of the training split is walked (0 ≤ seed < DATA_SEEDS)
     scale_from: str = "first"  # normalisation unit: mean point distance of the "first" frame or of "all" frames
     max_step_deg: float = 60.0  # camera steps per frame are 3–max degrees (synthetic.training.random_loop)
     head_frames: int = 0  # K > 0: supervise the DPT heads on K of the S frames (new ones each step); 0: all
@@ -64,6 +68,9 @@ class DataConfig:
         object.__setattr__(self, "texture", as_enum(TexturePattern, self.texture))
         if self.scale_from not in SCALE_FROM:
             raise ValueError(f"scale_from must be one of {SCALE_FROM}, got {self.scale_from!r}")
+        if not 0 <= int(self.seed) < DATA_SEEDS:
+            raise ValueError(f"data seed must be in [0, {DATA_SEEDS}) (each walks its own block of "
+                             f"{SEQUENCES_PER_SEED} training sequences), got {self.seed}")
         for name in ("batch", "frames", "height", "width"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -104,9 +111,11 @@ def normalise(seq: TrainSequence, scale_from: str = "first"):
     return (seq.depth / scale).astype(np.float32), (pts / scale).astype(np.float32), rel.astype(np.float32), scale
 
 
+
+
 def sequence_seed(cfg: DataConfig, step: int, slot: int, split: Split = Split.TRAIN) -> int:
-    """The seed of batch element `slot` at `step`: a fixed permutation-free walk through the split."""
-    index = (cfg.seed + step * cfg.batch + slot) % HELD_OUT_START
+    """The seed of batch element `slot` at `step`: a fixed walk through the data seed's block of the split."""
+    index = cfg.seed * SEQUENCES_PER_SEED + (step * cfg.batch + slot) % SEQUENCES_PER_SEED
     return split_seed(split, index)
 
 

@@ -8,7 +8,8 @@ import pytest
 from stac_jax.eval.synthetic import Scene, SceneConfig
 from stac_jax.eval.synthetic.training import HELD_OUT_START, Split, make_sequence, split_of, split_seed
 from stac_jax.model.geometry import pose_encoding_to_extri_intri, unproject_depth as unproject
-from stac_jax.train.data import DataConfig, extri_intri_to_pose_encoding, make_batch, normalise, sequence_seed
+from stac_jax.train.data import (DATA_SEEDS, SEQUENCES_PER_SEED, DataConfig, extri_intri_to_pose_encoding, make_batch,
+                                  normalise, sequence_seed)
 
 S, HH, WW = 5, 28, 42
 
@@ -57,6 +58,24 @@ def test_splits_are_disjoint_seed_ranges():
     assert min(sequence_seed(cfg, s, 0, Split.HELD_OUT) for s in range(50)) >= HELD_OUT_START
     with pytest.raises(ValueError, match="seed"):
         make_sequence(-1, 2, 28, 28)
+
+
+def test_each_data_seed_walks_its_own_block_of_rooms():
+    """Pieces of a chain given different data seeds train on different rooms (the walk used to be shifted by
+    the seed, so seeds 0-8 shared all but a few of their rooms); seed 0's walk is the one it always was."""
+    def seeds(seed, steps=3000, batch=1):
+        cfg = DataConfig(batch=batch, frames=2, height=28, width=28, seed=seed)
+        return {sequence_seed(cfg, step, slot) for step in range(steps) for slot in range(batch)}
+    assert seeds(0, 5) == {0, 1, 2, 3, 4}
+    walks = [seeds(s) for s in (0, 1, 2, DATA_SEEDS - 1)]
+    assert all(len(w) == 3000 for w in walks)
+    assert all(not (a & b) for i, a in enumerate(walks) for b in walks[i + 1:])
+    assert max(walks[-1]) < HELD_OUT_START
+    cfg = DataConfig(batch=2, frames=2, height=28, width=28, seed=1)  # a walk wraps inside its own block
+    assert sequence_seed(cfg, SEQUENCES_PER_SEED // 2, 0) == sequence_seed(cfg, 0, 0) == SEQUENCES_PER_SEED
+    for bad in (-1, DATA_SEEDS):
+        with pytest.raises(ValueError, match="data seed must be in"):
+            DataConfig(seed=bad)
 
 
 def test_normalisation_first_camera_identity_mean_distance_one():
