@@ -4,8 +4,9 @@
         [--label W8 --label STAC ...] [--out bench/out/compare_runs.json]
 
 Each argument names one policy of one result file (`FILE:POLICY`, the policy's name in the file's `runs`), or of
-several files pooled into one set of scenes (`A.json+B.json:POLICY`: their scene seeds must not overlap and their
-streams must be the same; so two 12-loop sets judge a model on 24 loops). The first is the baseline: every other is reported as the ratio of its mean over the baseline's mean for point Acc,
+several files pooled into one set of scenes (`A.json+B.json:POLICY`, when no file has that whole name: their scene
+seeds must not overlap and their streams must be the same; so two 12-loop sets judge a model on 24 loops). The
+first is the baseline: every other is reported as the ratio of its mean over the baseline's mean for point Acc,
 Comp and depth AbsRel, with the per-scene ratios, the scenes on which it is better (lower), and a 90% paired
 scene-bootstrap interval for the Acc ratio (`quality_vs_memory.bootstrap_ratio_interval`). Refused: a file
 without that policy, and runs whose scene seeds or streams (frames, loops, size, texture, scoring strides) differ
@@ -34,8 +35,9 @@ def parse_spec(text: str) -> tuple[str, str]:
 
 def load_run(path: str, policy: str) -> dict:
     """{"config": the file's stream config, "scenes": {seed: result}} of one policy in one result file, or in
-    the files of `path` joined by "+", pooled (refused: overlapping scene seeds, different streams)."""
-    if "+" in path:
+    the files of `path` joined by "+" (when no file has that name), pooled (refused: overlapping scene seeds,
+    different streams)."""
+    if "+" in path and not os.path.exists(path):
         return _pooled([load_run(part, policy) for part in path.split("+")], path)
     try:
         with open(path) as f:

@@ -84,7 +84,8 @@ def main():
     ap.add_argument("--max-step-deg", type=float, default=30.0)
     ap.add_argument("--texture", default="noise", choices=[t.value for t in TexturePattern])
     ap.add_argument("--heldout", type=int, default=48)
-    ap.add_argument("--data-seed", type=int, default=7, help="which block of the training split the walk goes through (0-19, stac_jax.train.data.DATA_SEEDS)")
+    ap.add_argument("--data-seed", type=int, default=7,
+                    help="which block of the training split the walk goes through (0-19: train.data.DATA_SEEDS)")
     ap.add_argument("--init-seed", type=int, default=3)
     ap.add_argument("--out", default="bench/out/train_camera_head_pilot.json")
     args = ap.parse_args()

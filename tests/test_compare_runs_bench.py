@@ -90,6 +90,8 @@ def test_pooled_files_equal_one_file_of_all_their_scenes_and_refuse_overlaps(tmp
     assert pooled["acc_ratio"] == pytest.approx((6.0 / 3) / (6.0 / 3)) and len(pooled["scenes"]) == 3
     with pytest.raises(ValueError, match=r"scene seeds \['7', '8'\] are in more than one"):
         cr.load_run(f"{first[0]}+{first[0]}", "window8")
+    named = write(tmp_path / "2700+loop16.json", "window8", base)  # a file with "+" in its name is one file
+    assert cr.load_run(named, "window8")["scenes"] == cr.load_run(whole[0], "window8")["scenes"]
     longer = write(tmp_path / "c2.json", "window8", base[2:], {**CONFIG, "frames": 200}, first_seed=9)
     with pytest.raises(ValueError, match="different streams pooled"):
         cr.load_run(f"{first[0]}+{longer}", "window8")

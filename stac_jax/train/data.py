@@ -111,8 +111,6 @@ def normalise(seq: TrainSequence, scale_from: str = "first"):
     return (seq.depth / scale).astype(np.float32), (pts / scale).astype(np.float32), rel.astype(np.float32), scale
 
 
-
-
 def sequence_seed(cfg: DataConfig, step: int, slot: int, split: Split = Split.TRAIN) -> int:
     """The seed of batch element `slot` at `step`: a fixed walk through the data seed's block of the split."""
     index = cfg.seed * SEQUENCES_PER_SEED + (step * cfg.batch + slot) % SEQUENCES_PER_SEED
