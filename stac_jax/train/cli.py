@@ -12,7 +12,7 @@ import argparse
 import sys
 
 from stac_jax.eval.synthetic.scene import TexturePattern
-from stac_jax.train.data import SCALE_FROM, DataConfig
+from stac_jax.train.data import SCALE_FROM, DataConfig, DataWalk
 from stac_jax.train.forward import METHODS
 from stac_jax.train.loop import DTYPES, TrainConfig, Trainable, train
 from stac_jax.train.losses import LossConfig, RotationLoss
@@ -63,6 +63,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="> 0: the match softmax runs over earlier patches within this many patches of the query's")
     p.add_argument("--data-seed", type=int, default=0,
                    help="which block of 50,000 training rooms the run walks (0-19; give each piece of a chain its own)")
+    p.add_argument("--data-walk", default=DataWalk.BLOCKS.value, choices=[w.value for w in DataWalk],
+                   help="'shifted': the walk of the runs before session 22 (to rerun their recipes exactly)")
     p.add_argument("--max-step-deg", type=float, default=60.0,
                    help="largest camera step per frame of the synthetic paths (3-60 degrees, log-uniform from 3)")
     p.add_argument("--texture", default="periodic", choices=[t.value for t in TexturePattern],
@@ -104,7 +106,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
                       rotation_loss=RotationLoss(args.rotation_loss))
     return TrainConfig(size=ModelSize(args.model_size),
                        data=DataConfig(batch=args.batch, frames=args.frames, height=args.height, width=args.width,
-                                       seed=args.data_seed, scale_from=args.scale_from,
+                                       seed=args.data_seed, walk=DataWalk(args.data_walk), scale_from=args.scale_from,
                                        max_step_deg=args.max_step_deg, head_frames=args.head_frames,
                                        matches=loss.uses_matches, texture=TexturePattern(args.texture)),
                        optim=OptimConfig(lr=args.lr, warmup_steps=args.warmup),

@@ -12,13 +12,15 @@ still "mean point distance ≈ 1", what STAC's voxel size 0.05 is measured in.
 The batch of step i is a pure function of (data seed, i): a killed run that resumes at step i sees the same
 data as an uninterrupted one. Each data seed walks its own block of `SEQUENCES_PER_SEED` training sequences, so
 the pieces of a chain given different seeds train on different rooms (until session 22 the seed only shifted the
-start of one walk: seeds 0–8 saw the same few thousand rooms; seed 0 is unchanged).
+start of one walk: seeds 0–8 saw the same few thousand rooms; seed 0 is unchanged; `DataWalk.SHIFTED` is that
+walk, for the runs made with it).
 
 Shape letters: `B` batch, `S` frames, `H`, `W` rows/cols.
 """
 from __future__ import annotations
 
 import dataclasses
+import enum
 from typing import NamedTuple
 
 import numpy as np
@@ -47,6 +49,13 @@ class Batch(NamedTuple):
 
 
 SCALE_FROM = ("first", "all")
+class DataWalk(enum.Enum):
+    """How the data seed picks the training rooms: BLOCKS (since session 22) walks the seed's own block;
+    SHIFTED (the runs before it, kept so they resume and rerun exactly) starts one shared walk `seed` rooms on."""
+    BLOCKS = "blocks"
+    SHIFTED = "shifted"
+
+
 SEQUENCES_PER_SEED = 50_000  # data seed s walks sequences [s·50,000, (s + 1)·50,000) of the split, then wraps
 DATA_SEEDS = HELD_OUT_START // SEQUENCES_PER_SEED  # 20 seeds, disjoint blocks that fill the training split
 
@@ -63,12 +72,16 @@ class DataConfig:
     head_frames: int = 0  # K > 0: supervise the DPT heads on K of the S frames (new ones each step); 0: all
     matches: bool = False  # also give each batch its patch correspondences (the match loss's targets)
     texture: TexturePattern = TexturePattern.PERIODIC  # the rooms' surface pattern (synthetic.scene)
+    walk: DataWalk = DataWalk.BLOCKS  # how `seed` picks the rooms (a run config without it is SHIFTED)
 
     def __post_init__(self):
         object.__setattr__(self, "texture", as_enum(TexturePattern, self.texture))
         if self.scale_from not in SCALE_FROM:
             raise ValueError(f"scale_from must be one of {SCALE_FROM}, got {self.scale_from!r}")
-        if not 0 <= int(self.seed) < DATA_SEEDS:
+        object.__setattr__(self, "walk", as_enum(DataWalk, self.walk))
+        if self.walk is DataWalk.SHIFTED and int(self.seed) < 0:
+            raise ValueError(f"data seed must be >= 0, got {self.seed}")
+        if self.walk is DataWalk.BLOCKS and not 0 <= int(self.seed) < DATA_SEEDS:
             raise ValueError(f"data seed must be in [0, {DATA_SEEDS}) (each walks its own block of "
                              f"{SEQUENCES_PER_SEED} training sequences), got {self.seed}")
         for name in ("batch", "frames", "height", "width"):
@@ -113,7 +126,10 @@ def normalise(seq: TrainSequence, scale_from: str = "first"):
 
 def sequence_seed(cfg: DataConfig, step: int, slot: int, split: Split = Split.TRAIN) -> int:
     """The seed of batch element `slot` at `step`: a fixed walk through the data seed's block of the split."""
-    index = cfg.seed * SEQUENCES_PER_SEED + (step * cfg.batch + slot) % SEQUENCES_PER_SEED
+    if cfg.walk is DataWalk.SHIFTED:
+        index = (cfg.seed + step * cfg.batch + slot) % HELD_OUT_START
+    else:
+        index = cfg.seed * SEQUENCES_PER_SEED + (step * cfg.batch + slot) % SEQUENCES_PER_SEED
     return split_seed(split, index)
 
 

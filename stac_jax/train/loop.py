@@ -31,7 +31,7 @@ from stac_jax.attention import AttentionImpl
 from stac_jax.model.stacking import stack_layers
 from stac_jax.config import ModelConfig, ModelKind, as_enum
 from stac_jax.model.vggt import CausalVGGT
-from stac_jax.train.data import Batch, DataConfig, make_batch, to_device
+from stac_jax.train.data import Batch, DataConfig, DataWalk, make_batch, to_device
 from stac_jax.train.forward import METHODS, causal_forward
 from stac_jax.train.losses import LossConfig, total_loss
 from stac_jax.train.matching import contrast_loss, flow_loss, match_loss
@@ -131,13 +131,15 @@ class TrainConfig:
         d["pos_embed_init"] = self.pos_embed_init.value
         d["trainable"] = self.trainable.value
         d["data"]["texture"] = self.data.texture.value
+        d["data"]["walk"] = self.data.walk.value
         d["loss"]["rotation_loss"] = self.loss.rotation_loss.value
         return d
 
     @classmethod
     def from_dict(cls, d: dict) -> "TrainConfig":
         """Inverse of `to_dict` (a run directory's train_config.json)."""
-        return cls(**{**d, "data": DataConfig(**d["data"]), "optim": OptimConfig(**d["optim"]),
+        data = {"walk": DataWalk.SHIFTED.value, **d["data"]}  # written before the walk was recorded: the old one
+        return cls(**{**d, "data": DataConfig(**data), "optim": OptimConfig(**d["optim"]),
                       "loss": LossConfig(**d["loss"])})
 
 

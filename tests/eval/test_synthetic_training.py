@@ -8,8 +8,8 @@ import pytest
 from stac_jax.eval.synthetic import Scene, SceneConfig
 from stac_jax.eval.synthetic.training import HELD_OUT_START, Split, make_sequence, split_of, split_seed
 from stac_jax.model.geometry import pose_encoding_to_extri_intri, unproject_depth as unproject
-from stac_jax.train.data import (DATA_SEEDS, SEQUENCES_PER_SEED, DataConfig, extri_intri_to_pose_encoding, make_batch,
-                                  normalise, sequence_seed)
+from stac_jax.train.data import (DATA_SEEDS, SEQUENCES_PER_SEED, DataConfig, DataWalk, extri_intri_to_pose_encoding,
+                                  make_batch, normalise, sequence_seed)
 
 S, HH, WW = 5, 28, 42
 
@@ -76,6 +76,24 @@ def test_each_data_seed_walks_its_own_block_of_rooms():
     for bad in (-1, DATA_SEEDS):
         with pytest.raises(ValueError, match="data seed must be in"):
             DataConfig(seed=bad)
+
+
+def test_the_shifted_walk_of_earlier_runs_is_kept_and_a_run_config_without_a_walk_reads_as_it():
+    """Runs before session 22 walked one shared order from `seed` on; their train_config.json has no walk, so
+    it reads as SHIFTED: they rerun and resume on their own rooms, and a BLOCKS run cannot resume in them."""
+    from stac_jax.train.loop import TrainConfig
+    old = DataConfig(batch=2, frames=2, height=28, width=28, seed=3, walk="shifted")
+    assert old.walk is DataWalk.SHIFTED
+    assert [sequence_seed(old, step, slot) for step in range(3) for slot in range(2)] == [3, 4, 5, 6, 7, 8]
+    assert sequence_seed(DataConfig(seed=25, walk=DataWalk.SHIFTED), 0, 0) == 25  # any seed >= 0, as it was
+    new = TrainConfig(data=DataConfig(frames=2, height=28, width=28, seed=3))
+    saved = new.to_dict()
+    assert saved["data"]["walk"] == "blocks" and TrainConfig.from_dict(saved) == new
+    del saved["data"]["walk"]
+    before = TrainConfig.from_dict(saved)
+    assert before.data.walk is DataWalk.SHIFTED and before != new  # so `--resume` refuses the other walk
+    with pytest.raises(ValueError, match="data seed must be >= 0"):
+        DataConfig(seed=-1, walk="shifted")
 
 
 def test_normalisation_first_camera_identity_mean_distance_one():
