@@ -8,6 +8,8 @@ Sequences: `make_sequence` of the held-out seeds HELD_OUT_START + 2000 + i by de
 sample, not tests/test_demo.py's OTHER_SEED), at the model's training size, with the sample's texture and camera
 steps unless told (`stac_jax.sample.SAMPLE_PATTERN`, `SAMPLE_MAX_STEP_DEG`), streamed with the full cache in
 chunks of 1 (the training forward's causality). The same scoring as `stac-jax reconstruct` (`ground_truth.score`).
+`--training-seeds` scores training seeds instead (from `--first-seed`, which is then a training seed; a data
+seed's rooms are `stac_jax.train.data.sequence_seed`), for a gap between the rooms trained on and unseen ones.
 Writes bench/out/heldout_quality.json (means and medians per checkpoint, and every sequence's numbers).
 """
 from __future__ import annotations
@@ -38,6 +40,18 @@ def held_out_seeds(first: int, count: int) -> list[int]:
         raise ValueError(f"--sequences must be >= 1, got {count}")
     if first + count > HELD_OUT_END:
         raise ValueError(f"seeds {first}..{first + count - 1} pass the last seed {HELD_OUT_END - 1}")
+    return [first + i for i in range(count)]
+
+
+def training_seeds(first: int, count: int) -> list[int]:
+    """The `count` consecutive training seeds from `first` (`--training-seeds`: a score on rooms a model may have
+    trained on, to set beside the held-out one); refused if any of them is held out."""
+    if first < 0:
+        raise ValueError(f"--first-seed must be >= 0, got {first}")
+    if count < 1:
+        raise ValueError(f"--sequences must be >= 1, got {count}")
+    if first + count > HELD_OUT_START:
+        raise ValueError(f"seeds {first}..{first + count - 1} pass the last training seed {HELD_OUT_START - 1}")
     return [first + i for i in range(count)]
 
 
@@ -77,6 +91,8 @@ def main() -> None:
     ap.add_argument("--sequences", type=int, default=24)
     ap.add_argument("--first-seed", type=int, default=FIRST_SEED,
                     help=f"seed of the first sequence (default {FIRST_SEED}; a held-out seed, >= {HELD_OUT_START})")
+    ap.add_argument("--training-seeds", action="store_true",
+                    help="score training seeds from --first-seed instead (a train/held-out gap: memorisation)")
     ap.add_argument("--frames", type=int, default=16)
     ap.add_argument("--texture", choices=[p.value for p in TexturePattern], default=SAMPLE_PATTERN.value)
     ap.add_argument("--max-step-deg", type=float, default=SAMPLE_MAX_STEP_DEG)
@@ -84,7 +100,7 @@ def main() -> None:
     args = ap.parse_args()
     pattern = TexturePattern(args.texture)
     try:
-        seeds = held_out_seeds(args.first_seed, args.sequences)
+        seeds = (training_seeds if args.training_seeds else held_out_seeds)(args.first_seed, args.sequences)
     except ValueError as err:
         ap.error(str(err))
     results = {}
@@ -101,7 +117,7 @@ def main() -> None:
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
     tmp = args.out + ".tmp"
     with open(tmp, "w") as f:
-        json.dump(dict(seeds=seeds, frames=args.frames, texture=pattern.value, max_step_deg=args.max_step_deg,
+        json.dump(dict(split="train" if args.training_seeds else "held_out", seeds=seeds, frames=args.frames, texture=pattern.value, max_step_deg=args.max_step_deg,
                        cache="full, chunk 1", targets=TARGETS, results=results),
                   f, indent=1)
     os.replace(tmp, args.out)

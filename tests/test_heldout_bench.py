@@ -52,3 +52,16 @@ def test_heldout_bench_seeds_start_where_asked_and_refuse_training_seeds():
         hq.held_out_seeds(HELD_OUT_START, 0)
     with pytest.raises(ValueError, match="last seed"):
         hq.held_out_seeds(hq.HELD_OUT_END - 1, 2)
+
+
+def test_heldout_bench_training_seeds_are_training_seeds_only():
+    from stac_jax.eval.synthetic.training import Split, split_of
+    seeds = hq.training_seeds(5, 3)
+    assert seeds == [5, 6, 7] and all(split_of(s) is Split.TRAIN for s in seeds)
+    assert hq.training_seeds(HELD_OUT_START - 2, 2)[-1] == HELD_OUT_START - 1
+    with pytest.raises(ValueError, match="last training seed"):
+        hq.training_seeds(HELD_OUT_START - 2, 3)
+    with pytest.raises(ValueError, match=">= 0"):
+        hq.training_seeds(-1, 2)
+    with pytest.raises(ValueError, match="sequences must be >= 1"):
+        hq.training_seeds(0, 0)
