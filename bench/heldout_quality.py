@@ -36,11 +36,7 @@ def held_out_seeds(first: int, count: int) -> list[int]:
     """The `count` consecutive seeds from `first`; refused if any of them is a training seed."""
     if first < HELD_OUT_START:
         raise ValueError(f"--first-seed {first} is a training seed (the held-out seeds start at {HELD_OUT_START})")
-    if count < 1:
-        raise ValueError(f"--sequences must be >= 1, got {count}")
-    if first + count > HELD_OUT_END:
-        raise ValueError(f"seeds {first}..{first + count - 1} pass the last seed {HELD_OUT_END - 1}")
-    return [first + i for i in range(count)]
+    return _seed_run(first, count, HELD_OUT_END, "the last seed")
 
 
 def training_seeds(first: int, count: int) -> list[int]:
@@ -48,11 +44,16 @@ def training_seeds(first: int, count: int) -> list[int]:
     trained on, to set beside the held-out one); refused if any of them is held out."""
     if first < 0:
         raise ValueError(f"--first-seed must be >= 0, got {first}")
+    return _seed_run(first, count, HELD_OUT_START, "the last training seed")
+
+
+def _seed_run(first: int, count: int, end: int, last: str) -> list[int]:
+    """[first, first + count), refused if empty or if it reaches `end` (`last` names the seed before it)."""
     if count < 1:
         raise ValueError(f"--sequences must be >= 1, got {count}")
-    if first + count > HELD_OUT_START:
-        raise ValueError(f"seeds {first}..{first + count - 1} pass the last training seed {HELD_OUT_START - 1}")
-    return [first + i for i in range(count)]
+    if first + count > end:
+        raise ValueError(f"seeds {first}..{first + count - 1} pass {last} {end - 1}")
+    return list(range(first, first + count))
 
 
 def _truth(seq) -> GroundTruth:
@@ -117,8 +118,9 @@ def main() -> None:
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
     tmp = args.out + ".tmp"
     with open(tmp, "w") as f:
-        json.dump(dict(split="train" if args.training_seeds else "held_out", seeds=seeds, frames=args.frames, texture=pattern.value, max_step_deg=args.max_step_deg,
-                       cache="full, chunk 1", targets=TARGETS, results=results),
+        json.dump(dict(split="train" if args.training_seeds else "held_out", seeds=seeds, frames=args.frames,
+                       texture=pattern.value, max_step_deg=args.max_step_deg, cache="full, chunk 1",
+                       targets=TARGETS, results=results),
                   f, indent=1)
     os.replace(tmp, args.out)
     print(f"wrote {args.out}")

@@ -49,6 +49,8 @@ class Batch(NamedTuple):
 
 
 SCALE_FROM = ("first", "all")
+
+
 class DataWalk(enum.Enum):
     """How the data seed picks the training rooms: BLOCKS (since session 22) walks the seed's own block;
     SHIFTED (the runs before it, kept so they resume and rerun exactly) starts one shared walk `seed` rooms on."""
