@@ -112,7 +112,7 @@ def summarise(runs: list[dict]) -> dict:
 
 def main(argv=None) -> dict:
     args = parse_args(argv)
-    period = period_of(args.frames, args.loops)
+    period = args.period
     options = StacOptions()
     model = stac_jax.load(args.checkpoint)
     policies = [qvm.BY_NAME[n] for n in args.policies]
@@ -160,7 +160,11 @@ def parse_args(argv=None):
         raise SystemExit(f"unknown policies {unknown}; choose from "
                          f"{[n for n, p in qvm.BY_NAME.items() if p.kind != 'window_eq']}")
     if args.scenes < 1:
-        raise SystemExit("--scenes must be >= 1")
+        ap.error("--scenes must be >= 1")
+    try:
+        args.period = period_of(args.frames, args.loops)
+    except ValueError as err:
+        ap.error(f"--frames {args.frames} --loops {args.loops}: {err}")
     if args.checkpoint is None:
         from stac_jax.cli import DEMO_CHECKPOINT
 

@@ -14,6 +14,10 @@ sys.path.insert(0, os.path.join(ROOT, "bench"))
 
 import revisit_drift as rd  # noqa: E402
 
+import stac_jax  # noqa: E402
+from stac_jax.config import CacheConfig, StacOptions  # noqa: E402
+from stac_jax.eval.synthetic.scene import TexturePattern  # noqa: E402
+
 
 def test_a_self_consistent_model_has_no_drift_and_every_voxel_in_reach():
     rng = np.random.default_rng(0)
@@ -60,6 +64,12 @@ def test_the_period_must_be_whole():
         rd.period_of(10, 1.0)
 
 
+def test_a_period_that_is_not_whole_is_refused_by_the_parser(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        rd.parse_args(["--frames", "300", "--loops", "2.75"])
+    assert exit_info.value.code == 2 and "whole number of frames" in capsys.readouterr().err
+
+
 def test_unknown_policy_is_refused():
     with pytest.raises(SystemExit, match="unknown"):
         rd.parse_args(["--policies", "stac,nope"])
@@ -77,3 +87,15 @@ def test_one_short_stream_end_to_end(tmp_path):
         assert lag["pairs"] == 4 * 16 and np.isfinite(lag["median"]) and 0.0 <= lag["within_radius"] <= 1.0
         assert 0.0 <= run["gate_pass"] <= 1.0
         assert res["summary"][name]["all_lag4"]["median"] == pytest.approx(lag["median"])
+    # the gate pass of the window policy (the whole 8-frame stream fits its window) against the shipped model's own
+    # confidences from a plain full-cache stream, sampled at the patch centres by hand
+    model = stac_jax.load(saved["config"]["checkpoint"])
+    stream = rd.qvm.make_long_stream(saved["config"]["scene_seed"], 8, 56, 56, 2.0,
+                                     TexturePattern(saved["config"]["texture"]))
+    conf = np.stack([np.asarray(r.world_points_conf, np.float64).reshape(56, 56)
+                     for r in stac_jax.stream(stream.frames, model, cache=CacheConfig.full())])
+    patch, c0 = model.config.patch_size, (model.config.patch_size - 1) // 2
+    patch_conf = np.mean([conf[:, c0 + dy::patch, c0 + dx::patch] for dy in (0, 1) for dx in (0, 1)], axis=0)
+    expected = float((patch_conf > StacOptions().conf_threshold).mean())
+    assert 0.0 < expected < 1.0  # the gate separates patches here, so the check can fail
+    assert res["runs"]["window8"][0]["gate_pass"] == pytest.approx(expected, abs=1e-9)
