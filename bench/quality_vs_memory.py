@@ -49,7 +49,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import enum
 import json
 import math
 import os
@@ -75,7 +74,7 @@ from stac_jax.eval.synthetic import training as synth  # noqa: E402
 from stac_jax.eval.synthetic.scene import Scene, TexturePattern  # noqa: E402
 from stac_jax.sample import SAMPLE_PATTERN  # noqa: E402
 from stac_jax.cache.stac import patch_points  # noqa: E402
-from stac_jax.config import StacOptions  # noqa: E402
+from stac_jax.config import StacOptions, parse_stac_option as parse_stac_option_value  # noqa: E402
 from stac_jax.step import DTYPES  # noqa: E402
 
 RESULTS = os.path.join(ROOT, "bench", "results")
@@ -131,20 +130,15 @@ BY_NAME = {p.name: p for p in POLICIES}
 
 
 def parse_stac_option(text: str) -> tuple[str, object]:
-    """`name=value` for a StacOptions field, the value converted to the field's type (enums by their value)."""
-    name, sep, value = text.partition("=")
-    fields = {f.name: f for f in dataclasses.fields(StacOptions)}
-    if not sep or name not in fields or name in ("revisit_frames",):
-        raise argparse.ArgumentTypeError(f"expected NAME=VALUE with NAME a StacOptions field, got {text!r}")
-    default = getattr(StacOptions(), name)
+    """`name=value` for a StacOptions field (`stac_jax.config.parse_stac_option`); not `revisit_frames`, which
+    this script sets with its own flag."""
     try:
-        if isinstance(default, bool):
-            if value.lower() not in ("true", "false", "1", "0"):
-                raise ValueError(value)
-            return name, value.lower() in ("true", "1")
-        return name, value if isinstance(default, enum.Enum) else type(default)(value)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"bad value for {name}: {value!r}") from None
+        name, value = parse_stac_option_value(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+    if name == "revisit_frames":
+        raise argparse.ArgumentTypeError("set revisit_frames with --revisit-frames, not --stac-option")
+    return name, value
 
 
 def parse_policies(text: str) -> list[Policy]:

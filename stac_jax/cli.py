@@ -32,7 +32,7 @@ def _add_reconstruct(sub):
                    help="converted checkpoint directory (default: the bundled small model trained on synthetic "
                         "rooms)")
     p.add_argument("--out", required=True, help="output folder (written atomically)")
-    p.add_argument("--cache", default="stac", help="stac | window:N | full (default stac: bounded memory)")
+    p.add_argument("--cache", default="stac", help="stac | stac:NAME=VALUE,... (StacOptions fields) | window:N | full (default stac: bounded memory)")
     p.add_argument("--start", type=int, default=0, help="first frame (index into the sorted images / the video)")
     p.add_argument("--stride", type=int, default=1, help="use every N-th frame")
     p.add_argument("--max-frames", type=int, default=None, help="use at most this many frames")

@@ -6,7 +6,7 @@ import enum
 import json
 from typing import Any, Mapping, Sequence
 
-from stac_jax.cache.temporal import SelectionMode  # noqa: F401  (re-exported: the ablation enums)
+from stac_jax.cache.temporal import ScoreDecay, SelectionMode  # noqa: F401  (re-exported: the ablation enums)
 from stac_jax.cache.voxel import FullPolicy, MergeWeighting, pages_for_budget  # noqa: F401
 
 
@@ -130,6 +130,7 @@ class StacOptions:
     """Every STAC default from the paper (Implementation Details) as a field, plus ablation switches."""
 
     gamma: float = 0.9  # score decay
+    score_decay: ScoreDecay = ScoreDecay.PER_STEP  # what one gamma decays: a step (chunk; authors' code) or a frame
     voxel_size: float = 0.05  # in the model's point-map units
     merge_threshold: float = 0.8  # λ
     merged_per_voxel: int = 4  # |G|
@@ -156,6 +157,8 @@ class StacOptions:
     def __post_init__(self):
         if not 0.0 < self.gamma <= 1.0:
             raise ValueError(f"gamma must be in (0, 1], got {self.gamma}")
+        if not isinstance(self.score_decay, ScoreDecay):
+            raise TypeError(f"score_decay must be a ScoreDecay (e.g. ScoreDecay.PER_FRAME), got {self.score_decay!r}")
         if self.voxel_size <= 0:
             raise ValueError(f"voxel_size must be > 0, got {self.voxel_size}")
         if self.merged_per_voxel < 2:
@@ -213,27 +216,48 @@ class CacheConfig:
     @classmethod
     def stac(cls, **options) -> "CacheConfig":
         """STAC with the paper's defaults; any `StacOptions` field can be overridden (enums or their strings)."""
-        if "selection" in options:
-            options["selection"] = as_enum(SelectionMode, options["selection"])
-        if "weighting" in options:
-            options["weighting"] = as_enum(MergeWeighting, options["weighting"])
-        if "when_full" in options:
-            options["when_full"] = as_enum(FullPolicy, options["when_full"])
+        enums = dict(selection=SelectionMode, weighting=MergeWeighting, when_full=FullPolicy, score_decay=ScoreDecay)
+        options = {name: as_enum(enums[name], value) if name in enums else value for name, value in options.items()}
         return cls(CachePolicy.STAC, stac_options=StacOptions(**options))
 
     @classmethod
     def parse(cls, text: str, *, max_frames: int = 300) -> "CacheConfig":
-        """`full`, `window:N` or `stac` (command-line form)."""
+        """`full`, `window:N`, `stac` or `stac:NAME=VALUE,...` (command-line form; NAME a `StacOptions` field)."""
         if text == "full":
             return cls.full(max_frames)
         if text == "stac":
             return cls.stac()
+        if text.startswith("stac:"):
+            try:
+                return cls.stac(**dict(parse_stac_option(item) for item in text[5:].split(",") if item))
+            except (ValueError, TypeError) as e:
+                raise ValueError(f"bad cache spec {text!r}: {e}") from e
         if text.startswith("window:"):
             try:
                 return cls.window(int(text.split(":", 1)[1]))
             except ValueError as e:
                 raise ValueError(f"bad cache spec {text!r}: {e}") from e
-        raise ValueError(f"unknown cache spec {text!r}; expected full, window:N or stac")
+        raise ValueError(f"unknown cache spec {text!r}; expected full, window:N, stac or stac:NAME=VALUE,...")
+
+
+def parse_stac_option(text: str) -> tuple[str, object]:
+    """`NAME=VALUE` for a `StacOptions` field -> (NAME, VALUE converted to the field's type; an enum's stays its
+    string, which `CacheConfig.stac` converts). ValueError names the problem."""
+    name, sep, value = text.partition("=")
+    defaults = StacOptions()
+    if not sep or name not in {f.name for f in dataclasses.fields(StacOptions)}:
+        raise ValueError(f"expected NAME=VALUE with NAME a StacOptions field, got {text!r}")
+    default = getattr(defaults, name)
+    if isinstance(default, bool):
+        if value.lower() not in ("true", "false", "1", "0"):
+            raise ValueError(f"bad value for {name}: {value!r} (expected true or false)")
+        return name, value.lower() in ("true", "1")
+    if isinstance(default, enum.Enum):
+        return name, value
+    try:
+        return name, type(default)(value)
+    except ValueError:
+        raise ValueError(f"bad value for {name}: {value!r} (expected {type(default).__name__})") from None
 
 
 def as_enum(enum_cls, value):

@@ -282,6 +282,17 @@ def test_cache_must_be_a_cache_config(s3r_model):
         stac_jax.CacheConfig.parse("lru")
 
 
+def test_stac_cache_spec_with_options():
+    spec = stac_jax.CacheConfig.parse("stac:score_decay=per_frame,voxel_size=0.1,use_anchors=false,chunk_size=1")
+    assert spec == stac_jax.CacheConfig.stac(score_decay="per_frame", voxel_size=0.1, use_anchors=False, chunk_size=1)
+    assert stac_jax.CacheConfig.parse("stac:") == stac_jax.CacheConfig.stac()
+    for bad, problem in [("stac:voxel=0.1", "StacOptions field"), ("stac:voxel_size=big", "expected float"),
+                         ("stac:use_spatial=maybe", "true or false"), ("stac:score_decay=per_chunk", "per_frame"),
+                         ("stac:gamma=1.5", "gamma must be"), ("stac:voxel_size", "NAME=VALUE")]:
+        with pytest.raises(ValueError, match=problem):
+            stac_jax.CacheConfig.parse(bad)
+
+
 class _CacheView(NamedTuple):
     agg: object
 

@@ -176,3 +176,22 @@ def test_batched_selection_equals_per_stream_selection(mode):
         want = tp.select_anchors(scores[b], valid[b], 7, mode=mode, rng=keys[b])
         for x, y in zip(got, want):
             np.testing.assert_array_equal(x[b], y)
+
+
+def test_step_decay_per_step_and_per_valid_frame():
+    valid = jnp.asarray([[True] * 4, [True, True, False, False], [False] * 4])
+    np.testing.assert_allclose(tp.step_decay(0.9, tp.ScoreDecay.PER_STEP, valid), [0.9, 0.9, 0.9], rtol=1e-7)
+    np.testing.assert_allclose(tp.step_decay(0.9, "per_frame", valid), [0.9 ** 4, 0.9 ** 2, 1.0], rtol=1e-6)
+    with pytest.raises(ValueError):
+        tp.step_decay(0.9, "per_chunk", valid)
+
+
+def test_score_decay_option_is_parsed_and_checked():
+    from stac_jax.config import CacheConfig, StacOptions
+
+    assert CacheConfig.stac(score_decay="per_frame").stac_options.score_decay is tp.ScoreDecay.PER_FRAME
+    assert StacOptions().score_decay is tp.ScoreDecay.PER_STEP  # the authors' code: once per chunk
+    with pytest.raises(ValueError, match="per_step"):
+        CacheConfig.stac(score_decay="per_chunk")
+    with pytest.raises(TypeError, match="ScoreDecay"):
+        StacOptions(score_decay="per_frame")

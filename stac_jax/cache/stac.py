@@ -248,8 +248,9 @@ class StacPolicy:
         colsum = jnp.swapaxes(out.agg_colsum, 0, 1)  # [B, L, H, C + N]
 
         # 1. scores (a chunk without a valid frame changes nothing)
+        gamma = jnp.repeat(temporal.step_decay(o.gamma, o.score_decay, frame_valid), lyr)[:, None, None]  # [B*L,1,1]
         decayed = temporal.decay_scores(ext.scores.reshape(b * lyr, hd, ct),
-                                        colsum[..., :ct].reshape(b * lyr, hd, ct), o.gamma).reshape(valid.shape)
+                                        colsum[..., :ct].reshape(b * lyr, hd, ct), gamma).reshape(valid.shape)
         scores = jnp.where(ok4, jnp.where(valid, decayed, 0.0), ext.scores)
         s_new = colsum[..., -n:]  # [B, L, H, N]
 

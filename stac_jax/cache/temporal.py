@@ -27,6 +27,27 @@ class SelectionMode(enum.Enum):
     RANDOM = "random"  # uniformly random among valid candidates (the "random selection" ablation)
 
 
+class ScoreDecay(enum.Enum):
+    """What one factor of `gamma` decays: a jitted step (a chunk of frames) or a frame.
+
+    The paper writes the update per time step with the current frame's queries; at chunk 1 both are the same.
+    With chunks of T frames, PER_STEP decays once a chunk (the authors' code: `S <- gamma S + s` per chunk) and
+    PER_FRAME decays by gamma**T for a chunk of T valid frames (the chunk's attention is summed, as in PER_STEP).
+    """
+
+    PER_STEP = "per_step"    # gamma once per step (the authors' code; the default)
+    PER_FRAME = "per_frame"  # gamma ** (valid frames of the step): the paper's per-frame formula read literally
+
+
+def step_decay(gamma: float, mode: ScoreDecay, frame_valid: jax.Array) -> jax.Array:
+    """The decay factor of one step for each stream: frame_valid [B, T] bool -> [B] float32."""
+    mode = ScoreDecay(mode)
+    per_stream = jnp.full(frame_valid.shape[:1], gamma, jnp.float32)
+    if mode is ScoreDecay.PER_STEP:
+        return per_stream
+    return per_stream ** jnp.sum(frame_valid, axis=1).astype(jnp.float32)
+
+
 def _check(name: str, x, ndim: int, kind: str) -> None:
     if not hasattr(x, "shape") or not hasattr(x, "dtype"):
         raise TypeError(f"{name} must be an array, got {type(x).__name__}")
