@@ -61,16 +61,25 @@ class PointSource(enum.Enum):
 
 @dataclasses.dataclass(frozen=True)
 class CacheSpec:
-    """A cache policy as written on the command line: `full`, `window:N` or `stac`."""
+    """A cache policy as written on the command line: `full`, `window:N`, `stac` or `stac:NAME=VALUE,...` (any
+    `StacOptions` fields, checked when parsed)."""
 
     kind: CacheKind
     window: int | None = None
+    stac_options: tuple[tuple[str, object], ...] = ()  # (field, value) pairs, in the order written
 
     @classmethod
     def parse(cls, text: str) -> "CacheSpec":
-        m = re.fullmatch(r"(full|stac)|window:(\d+)", text.strip())
+        text = text.strip()
+        if text.startswith("stac:"):
+            from stac_jax.config import CacheConfig, parse_stac_option
+
+            options = tuple(parse_stac_option(item) for item in text[5:].split(",") if item)
+            CacheConfig.stac(**dict(options))  # refuses bad values (gamma > 1, an unknown enum, ...) now
+            return cls(CacheKind.STAC, stac_options=options)
+        m = re.fullmatch(r"(full|stac)|window:(\d+)", text)
         if m is None:
-            raise ValueError(f"cache must be full, window:N or stac, got {text!r}")
+            raise ValueError(f"cache must be full, window:N, stac or stac:NAME=VALUE,..., got {text!r}")
         if m.group(1):
             return cls(CacheKind(m.group(1)))
         size = int(m.group(2))
@@ -80,6 +89,8 @@ class CacheSpec:
 
     @property
     def label(self) -> str:
+        if self.kind is CacheKind.STAC and self.stac_options:
+            return "STAC(" + ",".join(f"{name}={value}" for name, value in self.stac_options) + ")"
         return {CacheKind.FULL: "full", CacheKind.WINDOW: f"W{self.window}",
                 CacheKind.STAC: "STAC"}[self.kind]
 
@@ -91,9 +102,11 @@ class CacheSpec:
             return stac_jax.CacheConfig.full(max_frames=max_frames)
         if self.kind is CacheKind.WINDOW:
             return stac_jax.CacheConfig.window(size=self.window)
-        return stac_jax.CacheConfig.stac()
+        return stac_jax.CacheConfig.stac(**dict(self.stac_options))
 
     def __str__(self) -> str:
+        if self.kind is CacheKind.STAC and self.stac_options:
+            return "stac:" + ",".join(f"{name}={value}" for name, value in self.stac_options)
         return f"window:{self.window}" if self.kind is CacheKind.WINDOW else self.kind.value
 
 
@@ -486,7 +499,8 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--root", required=True, type=Path,
                    help="dataset folder, e.g. data/7scenes (layouts: eval-protocol §4)")
     p.add_argument("--checkpoint", required=True, type=Path, help="orbax dir from `python -m convert`")
-    p.add_argument("--cache", required=True, type=CacheSpec.parse, help="full | window:N | stac")
+    p.add_argument("--cache", required=True, type=CacheSpec.parse,
+                   help="full | window:N | stac | stac:NAME=VALUE,... (StacOptions fields)")
     p.add_argument("--out", required=True, type=Path, help="output directory")
     p.add_argument("--task", choices=[t.value for t in Task], default=None,
                    help="default: recon for 7scenes/nrgbd, pose for tum/scannet/sintel, depth for bonn/kitti")

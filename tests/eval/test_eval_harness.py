@@ -123,9 +123,14 @@ def test_cache_spec_parsing():
     assert CacheSpec.parse("full") == CacheSpec(CacheKind.FULL)
     assert CacheSpec.parse("window:8") == CacheSpec(CacheKind.WINDOW, 8)
     assert str(CacheSpec.parse("window:26")) == "window:26" and CacheSpec.parse("stac").label == "STAC"
-    for bad in ("window", "window:0", "window:x", "h2o", ""):
+    for bad in ("window", "window:0", "window:x", "h2o", "", "stac:voxel=1", "stac:gamma=2", "stac:score_decay=x"):
         with pytest.raises(ValueError):
             CacheSpec.parse(bad)
+    spec = CacheSpec.parse("stac:score_decay=per_frame,voxel_size=0.1")
+    assert spec.label == "STAC(score_decay=per_frame,voxel_size=0.1)" and CacheSpec.parse(str(spec)) == spec
+    options = spec.to_cache_config(10).stac_options
+    assert options.score_decay.value == "per_frame" and options.voxel_size == 0.1
+    assert CacheSpec.parse("stac").to_cache_config(10).stac_options.voxel_size == 0.05
 
 
 def test_config_validation():
