@@ -130,7 +130,8 @@ class StacOptions:
     """Every STAC default from the paper (Implementation Details) as a field, plus ablation switches."""
 
     gamma: float = 0.9  # score decay
-    score_decay: ScoreDecay = ScoreDecay.PER_STEP  # what one gamma decays: a step (chunk; authors' code) or a frame
+    score_decay: ScoreDecay = ScoreDecay.PER_FRAME  # what one gamma decays: a frame (the paper; default since
+    # session 26, by a registered rule: bench/RESULTS.md) or a step (a chunk: the authors' code, PER_STEP)
     voxel_size: float = 0.05  # in the model's point-map units
     merge_threshold: float = 0.8  # λ
     merged_per_voxel: int = 4  # |G|

@@ -84,8 +84,8 @@ def stream0(result):
 class TemporalReference:
     """Plain bookkeeping of reference + window + Top-K anchors, per (layer, head), by token id."""
 
-    def __init__(self, s, k, gamma):
-        self.s, self.k, self.gamma = s, k, gamma
+    def __init__(self, s, k, gamma, per_frame):
+        self.s, self.k, self.gamma, self.per_frame = s, k, gamma, per_frame
         self.scores = [[{} for _ in range(H)] for _ in range(L)]  # id -> score, temporal tokens only
         self.anchors = [[set() for _ in range(H)] for _ in range(L)]
         self.window_frames: list[int] = []
@@ -103,8 +103,9 @@ class TemporalReference:
         for l in range(L):
             for h in range(H):
                 sc = self.scores[l][h]
+                factor = self.gamma ** t if self.per_frame else self.gamma  # the paper's per frame / the code's per chunk
                 for i in list(sc):
-                    sc[i] = self.gamma * sc[i] + float(colsum_of(np.asarray(i), step, l, h))
+                    sc[i] = factor * sc[i] + float(colsum_of(np.asarray(i), step, l, h))
                 cand = list(self.anchors[l][h]) + leaving_ids
                 ranked = sorted(cand, key=lambda i: -sc[i])
                 keep = set(ranked[: self.k])
@@ -124,14 +125,15 @@ def regions(cache, s, k):
     return ids, ok, (slice(0, P), slice(P, a0), slice(a0, a0 + k))
 
 
+@pytest.mark.parametrize("decay", ["per_frame", "per_step"])
 @pytest.mark.parametrize("chunk", [1, 4])
-def test_temporal_cache_matches_reference_without_spatial_cache(chunk):
-    opts = dict(use_spatial=False, window_frames=4, anchor_frames=1.6, gamma=0.9)
+def test_temporal_cache_matches_reference_without_spatial_cache(chunk, decay):
+    opts = dict(use_spatial=False, window_frames=4, anchor_frames=1.6, gamma=0.9, score_decay=decay)
     policy = StacPolicy(CFG, stac_jax.CacheConfig.stac(**opts), CameraCacheMode.PER_ITERATION, jnp.float32)
     shape = StreamShape(1, chunk, HH, WW)
     cache = policy.init(shape)
     s, k = 4, int(round(1.6 * P))
-    ref = TemporalReference(s, k, 0.9)
+    ref = TemporalReference(s, k, 0.9, per_frame=decay == "per_frame")
     update = jax.jit(lambda c, o, fi: stream0(policy.update(c, o, fi[None], jnp.ones((1,) + fi.shape, bool), shape)))
     rng = np.random.default_rng(0)
     for step, frame0 in enumerate(range(0, 24, chunk)):

@@ -141,10 +141,12 @@ def test_per_frame_score_decay_is_gamma_to_the_chunk_per_step(s3r_model, s3r_ref
     gamma 0.9**4, and different scores from PER_STEP with gamma 0.9 (so the option reaches the step)."""
     frames = synthetic_stream(s3r_ref, 16)
     per_frame = run(s3r_model, frames, stac_jax.CacheConfig.stac(score_decay="per_frame", gamma=0.9, **SMALL))
-    as_step = run(s3r_model, frames, stac_jax.CacheConfig.stac(gamma=0.9 ** 4, **SMALL))
-    per_step = run(s3r_model, frames, stac_jax.CacheConfig.stac(gamma=0.9, **SMALL))
-    scores = [np.asarray(session.cache.extra.scores) for _, session in (per_frame, as_step, per_step)]
+    as_step = run(s3r_model, frames, stac_jax.CacheConfig.stac(score_decay="per_step", gamma=0.9 ** 4, **SMALL))
+    per_step = run(s3r_model, frames, stac_jax.CacheConfig.stac(score_decay="per_step", gamma=0.9, **SMALL))
+    default = run(s3r_model, frames, stac_jax.CacheConfig.stac(gamma=0.9, **SMALL))  # PER_FRAME, the default
+    scores = [np.asarray(session.cache.extra.scores) for _, session in (per_frame, as_step, per_step, default)]
     np.testing.assert_allclose(scores[0], scores[1], rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(scores[0], scores[3])
     assert np.abs(scores[0] - scores[2]).max() > 1e-2
     for a, b in zip(per_frame[0], as_step[0]):
         assert rel_err(a.world_points, b.world_points) <= 1e-5, a.index

@@ -190,7 +190,8 @@ def test_score_decay_option_is_parsed_and_checked():
     from stac_jax.config import CacheConfig, StacOptions
 
     assert CacheConfig.stac(score_decay="per_frame").stac_options.score_decay is tp.ScoreDecay.PER_FRAME
-    assert StacOptions().score_decay is tp.ScoreDecay.PER_STEP  # the authors' code: once per chunk
+    assert StacOptions().score_decay is tp.ScoreDecay.PER_FRAME  # the paper's formula (the registered rule, session 26)
+    assert CacheConfig.stac(score_decay="per_step").stac_options.score_decay is tp.ScoreDecay.PER_STEP
     with pytest.raises(ValueError, match="per_step"):
         CacheConfig.stac(score_decay="per_chunk")
     with pytest.raises(TypeError, match="ScoreDecay"):
