@@ -2,7 +2,7 @@
 
     python bench/stac_update.py [--steps 20] [--chunk 4] [--dtype float32] [--budget-gb 0.5] [--scene room]
                                 [--collapse] [--capacity-x 4] [--forward [--forward-reps 3]] [--baseline DIR]
-                                [--layers 24] [--size 392x518]
+                                [--layers 24] [--size 392x518] [--score-decay per_frame|per_step]
 
 Synthetic outputs (no model): random keys/values, uniform column sums, and world points of a pinhole camera
 (60° horizontal field of view) orbiting inside a 3×3×3 box room (radius 0.5, looking outward, one lap every
@@ -50,7 +50,7 @@ import jax.numpy as jnp  # noqa: E402
 import stac_jax  # noqa: E402
 from stac_jax.cache import stac as stac_mod  # noqa: E402
 from stac_jax.cache.stac import StacPolicy  # noqa: E402
-from stac_jax.config import CameraCacheMode, ModelConfig  # noqa: E402
+from stac_jax.config import CameraCacheMode, ModelConfig, ScoreDecay, StacOptions  # noqa: E402
 from stac_jax.step import StreamShape  # noqa: E402
 
 ROOM_HALF = 1.5  # the room is [-1.5, 1.5]^3
@@ -168,7 +168,8 @@ def scene_steps(cfg, args, scene: str, budget_bytes: int, impl: str = "this"):
     """Generator: yields after each timed update step of `scene`; its last value is the scene's result dict.
     impl "this": this checkout's StacPolicy; "base": the one `--baseline` loaded."""
     dtype = jnp.dtype(args.dtype)
-    opts = stac_jax.CacheConfig.stac(store_budget_bytes=int(budget_bytes), max_voxels=args.max_voxels or 1 << 20)
+    opts = stac_jax.CacheConfig.stac(store_budget_bytes=int(budget_bytes), max_voxels=args.max_voxels or 1 << 20,
+                                     score_decay=args.score_decay)
     policy_cls = StacPolicy if impl == "this" else BASELINE["StacPolicy"]
     policy = policy_cls(cfg, opts, CameraCacheMode.PER_ITERATION, dtype)
     shape = StreamShape(1, args.chunk, args.height, args.width)
@@ -288,6 +289,8 @@ def main():
     ap.add_argument("--max-voxels", type=int, default=0, help="cap V (0: the budget decides)")
     ap.add_argument("--heads", type=int, default=16, help="heads H (released: 16; head dim stays 64)")
     ap.add_argument("--size", default="392x518", help="frame HxW (released: 392x518)")
+    ap.add_argument("--score-decay", choices=[d.value for d in ScoreDecay], default=StacOptions().score_decay.value,
+                    help="StacOptions.score_decay (default: the library's)")
     ap.add_argument("--lap", type=int, default=300, help="frames per orbit of the room")
     ap.add_argument("--scores", choices=["uniform", "random"], default="uniform",
                     help="column sums of the synthetic attention: uniform (every score ties) or random per key")
