@@ -33,7 +33,7 @@ class ScoreDecay(enum.Enum):
     The paper writes the update per time step with the current frame's queries; at chunk 1 both are the same.
     With chunks of T frames, PER_STEP decays once a chunk (the authors' code: `S <- gamma S + s` per chunk) and
     PER_FRAME decays by gamma**T for a chunk of T valid frames (the chunk's attention is summed, as in PER_STEP).
-    PER_FRAME is the default: on 24 fresh loops of the shipped model it was 2.9% more accurate (bench/RESULTS.md,
+    PER_FRAME is the default: on 24 fresh loops of session 20's model it was 2.9% more accurate (bench/RESULTS.md,
     session 26, by a rule registered before those loops ran).
     """
 
