@@ -38,7 +38,7 @@ class ScoreDecay(enum.Enum):
     """
 
     PER_STEP = "per_step"    # gamma once per step (the authors' code)
-    PER_FRAME = "per_frame"  # gamma ** (valid frames of the step): the paper's per-frame formula read literally (default)
+    PER_FRAME = "per_frame"  # gamma ** (valid frames of the step): the paper's formula read literally (default)
 
 
 def step_decay(gamma: float, mode: ScoreDecay, frame_valid: jax.Array) -> jax.Array:
