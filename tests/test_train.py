@@ -245,6 +245,31 @@ def test_training_the_camera_head_alone_leaves_every_other_param_and_lowers_the_
         config_from_args(build_parser().parse_args(["--out", "x", "--steps", "3", "--train-only", "camera-head"]))
 
 
+@pytest.mark.parametrize("trainable, groups", [("depth-head", {"depth_head"}),
+                                               ("dense-heads", {"depth_head", "point_head"})])
+def test_training_the_dense_heads_alone_leaves_every_other_param_and_lowers_their_loss(trainable, groups):
+    cfg = dataclasses.replace(CFG, trainable=trainable)
+    assert set(cfg.trainable.param_groups) == groups
+    _, step = train_step_for(cfg)
+    params, state = fresh_state(cfg)
+    start = jax.tree.map(np.asarray, params)
+    batch = to_device(make_batch(cfg.data, 0))
+    depth = []
+    for _ in range(5):
+        params, state, metrics = step(params, state, batch)
+        depth.append(float(metrics["depth_reg"]))
+    assert depth[-1] < depth[0] - 0.02 * depth[0], depth
+    for name in start:
+        same = jax.tree.leaves(jax.tree.map(lambda a, b: bool(np.array_equal(a, np.asarray(b))), start[name],
+                                            params[name]))
+        assert all(same) != (name in groups), f"{name}: changed {not all(same)}, trainable {name in groups}"
+    args = build_parser().parse_args(["--out", "x", "--steps", "3", "--train-only", trainable, "--init-from", "ckpt",
+                                      "--depth-weight", "4", "--point-weight", "0.5"])
+    parsed = config_from_args(args)
+    assert parsed.trainable.param_groups == cfg.trainable.param_groups
+    assert (parsed.loss.depth_weight, parsed.loss.point_weight) == (4.0, 0.5)
+
+
 def _nan_depth_batch(index):
     b = make_batch(CFG.data, index)
     return b._replace(depth=np.full_like(b.depth, np.nan))

@@ -41,6 +41,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "the trunk and camera head still see every frame); 0: all frames")
     p.add_argument("--camera-weight", type=float, default=LossConfig.camera_weight,
                    help="weight of the camera (pose encoding) loss against depth and points (1 each)")
+    p.add_argument("--depth-weight", type=float, default=LossConfig.depth_weight,
+                   help="weight of the depth terms (conf + reg + grad)")
+    p.add_argument("--point-weight", type=float, default=LossConfig.point_weight,
+                   help="weight of the point-map terms (conf + reg + grad)")
     p.add_argument("--focal-weight", type=float, default=LossConfig.focal_weight,
                    help="weight of the FoV term inside the camera loss (translation and rotation: 1)")
     p.add_argument("--rotation-loss", default=RotationLoss.SIGNED.value, choices=[r.value for r in RotationLoss],
@@ -81,8 +85,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--qk-norm-init", type=float, default=1.0,
                    help="the fresh q/k-norm scales (1; attention logits are bounded by its square times sqrt(D))")
     p.add_argument("--train-only", default="all", choices=[t.value for t in Trainable],
-                   help="update only these params (camera-head: the camera head on the frozen trunk of --init-from; "
-                        "docs/TRAINING.md, session 16)")
+                   help="update only these params on the frozen rest of --init-from (camera-head: the camera head, "
+                        "docs/TRAINING.md, session 16; depth-head, dense-heads: the depth head, or depth and point "
+                        "heads, session 27)")
     p.add_argument("--init-from", default=None, metavar="CHECKPOINT",
                    help="start from this stac_jax checkpoint's params (fine-tuning; fresh optimiser state)")
     p.add_argument("--checkpoint-every", type=int, default=50)
@@ -98,6 +103,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         raise ValueError(f"--train-only {args.train_only} freezes every other param: it needs --init-from CKPT "
                          "(a trained model to keep), not a random initialisation")
     loss = LossConfig(camera_weight=args.camera_weight, focal_weight=args.focal_weight,
+                      depth_weight=args.depth_weight, point_weight=args.point_weight,
                       match_weight=args.match_weight, match_layer=args.match_layer,
                       flow_weight=args.flow_weight, flow_layer=args.flow_layer,
                       match_head=args.match_head, match_moved_only=args.match_moved_only,

@@ -56,6 +56,14 @@ class Trainable(enum.Enum):
     ALL = "all"
     CAMERA_HEAD = "camera-head"  # the camera head alone on a frozen trunk (docs/TRAINING.md, session 16): the
     # gradient flows through the head only, so a step costs little more than the forward
+    DEPTH_HEAD = "depth-head"  # the depth head alone: a probe of what depth the frozen trunk's tokens hold
+    DENSE_HEADS = "dense-heads"  # the depth and point heads on the frozen trunk
+
+    @property
+    def param_groups(self) -> tuple[str, ...] | None:
+        """The top-level param groups this choice updates (None: every param)."""
+        return {Trainable.ALL: None, Trainable.CAMERA_HEAD: ("camera_head",), Trainable.DEPTH_HEAD: ("depth_head",),
+                Trainable.DENSE_HEADS: ("depth_head", "point_head")}[self]
 
 
 def sincos_table(grid: int, channels: int) -> np.ndarray:
@@ -234,18 +242,20 @@ def make_train_step(cfg: TrainConfig, optimizer):
                      *contrast_loss(out.layers[layer], batch.matches, cfg.model, cfg.loss.contrast_temperature))
         return total_loss(out, batch, cfg.loss, match)
 
+    groups = cfg.trainable.param_groups
+
     def gradients(params, batch: Batch):
-        if cfg.trainable is Trainable.ALL:
+        if groups is None:
             return jax.value_and_grad(loss_fn, has_aux=True)(params, batch)
-        # the camera head alone: differentiate through it only; every other param gets a zero gradient
-        head_loss = lambda head: loss_fn({**params, "camera_head": head}, batch)  # noqa: E731
-        value, head_grads = jax.value_and_grad(head_loss, has_aux=True)(params["camera_head"])
-        return value, {**jax.tree.map(jnp.zeros_like, params), "camera_head": head_grads}
+        # some heads alone: differentiate through them only; every other param gets a zero gradient
+        head_loss = lambda heads: loss_fn({**params, **heads}, batch)  # noqa: E731
+        value, head_grads = jax.value_and_grad(head_loss, has_aux=True)({name: params[name] for name in groups})
+        return value, {**jax.tree.map(jnp.zeros_like, params), **head_grads}
 
     def frozen(updates):  # zero updates outside the trainable params (AdamW's weight decay included)
-        if cfg.trainable is Trainable.ALL:
+        if groups is None:
             return updates
-        return {**jax.tree.map(jnp.zeros_like, updates), "camera_head": updates["camera_head"]}
+        return {**jax.tree.map(jnp.zeros_like, updates), **{name: updates[name] for name in groups}}
 
     def step(params, opt_state, batch: Batch):
         (_, parts), grads = gradients(params, batch)
