@@ -216,28 +216,31 @@ def test_train_step_lowers_loss_on_fixed_batch():
     assert step._cache_size() == 1  # one compiled train step (train() below reuses it)
 
 
+def _train_alone(cfg, metric: str, steps: int = 5) -> tuple[list[float], set[str]]:
+    """`steps` updates of `cfg` on one fixed batch -> (`metric` after each, the top-level param groups changed)."""
+    _, step = train_step_for(cfg)
+    params, state = fresh_state(cfg)
+    start = jax.tree.map(np.asarray, params)
+    batch = to_device(make_batch(cfg.data, 0))
+    values = []
+    for _ in range(steps):
+        params, state, metrics = step(params, state, batch)
+        values.append(float(metrics[metric]))
+    changed = {name for name in start
+               if not all(jax.tree.leaves(jax.tree.map(lambda a, b: bool(np.array_equal(a, np.asarray(b))),
+                                                       start[name], params[name])))}
+    return values, changed
+
+
 def test_training_the_camera_head_alone_leaves_every_other_param_and_lowers_the_camera_loss():
     cfg = dataclasses.replace(CFG, trainable="camera-head")
     assert cfg.trainable is Trainable.CAMERA_HEAD
     assert TrainConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
     assert TrainConfig.from_dict({k: v for k, v in CFG.to_dict().items() if k != "trainable"}).trainable \
         is Trainable.ALL  # a run directory from before the option reads as training everything
-    _, step = train_step_for(cfg)
-    params, state = fresh_state(cfg)
-    start = jax.tree.map(np.asarray, params)
-    batch = to_device(make_batch(cfg.data, 0))
-    camera = []
-    for _ in range(5):
-        params, state, metrics = step(params, state, batch)
-        camera.append(float(metrics["camera_camera"]))
+    camera, changed = _train_alone(cfg, "camera_camera")
     assert camera[-1] < camera[0] - 0.05 * camera[0], camera
-    for name in start:
-        same = jax.tree.leaves(jax.tree.map(lambda a, b: bool(np.array_equal(a, np.asarray(b))), start[name],
-                                            params[name]))
-        if name == "camera_head":
-            assert not all(same), "the camera head did not change"
-        else:
-            assert all(same), f"{name} changed although only the camera head trains"
+    assert changed == {"camera_head"}, changed
     args = build_parser().parse_args(["--out", "x", "--steps", "3", "--train-only", "camera-head",
                                       "--init-from", "ckpt"])
     assert config_from_args(args).trainable is Trainable.CAMERA_HEAD
@@ -250,19 +253,9 @@ def test_training_the_camera_head_alone_leaves_every_other_param_and_lowers_the_
 def test_training_the_dense_heads_alone_leaves_every_other_param_and_lowers_their_loss(trainable, groups):
     cfg = dataclasses.replace(CFG, trainable=trainable)
     assert set(cfg.trainable.param_groups) == groups
-    _, step = train_step_for(cfg)
-    params, state = fresh_state(cfg)
-    start = jax.tree.map(np.asarray, params)
-    batch = to_device(make_batch(cfg.data, 0))
-    depth = []
-    for _ in range(5):
-        params, state, metrics = step(params, state, batch)
-        depth.append(float(metrics["depth_reg"]))
+    depth, changed = _train_alone(cfg, "depth_reg")
     assert depth[-1] < depth[0] - 0.02 * depth[0], depth
-    for name in start:
-        same = jax.tree.leaves(jax.tree.map(lambda a, b: bool(np.array_equal(a, np.asarray(b))), start[name],
-                                            params[name]))
-        assert all(same) != (name in groups), f"{name}: changed {not all(same)}, trainable {name in groups}"
+    assert changed == groups, changed
     args = build_parser().parse_args(["--out", "x", "--steps", "3", "--train-only", trainable, "--init-from", "ckpt",
                                       "--depth-weight", "4", "--point-weight", "0.5"])
     parsed = config_from_args(args)
