@@ -256,11 +256,8 @@ def test_training_the_dense_heads_alone_leaves_every_other_param_and_lowers_thei
     depth, changed = _train_alone(cfg, "depth_reg")
     assert depth[-1] < depth[0] - 0.02 * depth[0], depth
     assert changed == groups, changed
-    args = build_parser().parse_args(["--out", "x", "--steps", "3", "--train-only", trainable, "--init-from", "ckpt",
-                                      "--depth-weight", "4", "--point-weight", "0.5"])
-    parsed = config_from_args(args)
-    assert parsed.trainable.param_groups == cfg.trainable.param_groups
-    assert (parsed.loss.depth_weight, parsed.loss.point_weight) == (4.0, 0.5)
+    args = build_parser().parse_args(["--out", "x", "--steps", "3", "--train-only", trainable, "--init-from", "ckpt"])
+    assert config_from_args(args).trainable.param_groups == cfg.trainable.param_groups
 
 
 def _nan_depth_batch(index):
@@ -386,6 +383,13 @@ def test_command_line_loss_weights_reach_the_config(tmp_path, capsys):
     assert dataclasses.replace(cfg.loss, camera_weight=5.0, focal_weight=0.5) == losses.LossConfig()
     assert cli_main(base + ["--camera-weight", "-1"]) == 2
     assert "camera_weight must be a finite number >= 0" in capsys.readouterr().err
+    cfg = config_from_args(build_parser().parse_args(base + ["--depth-weight", "4", "--point-weight", "0.5"]))
+    assert (cfg.loss.depth_weight, cfg.loss.point_weight) == (4.0, 0.5)
+    assert dataclasses.replace(cfg.loss, depth_weight=1.0, point_weight=1.0) == losses.LossConfig()
+    assert cli_main(base + ["--depth-weight", "-1"]) == 2
+    assert "depth_weight must be a finite number >= 0" in capsys.readouterr().err
+    assert cli_main(base + ["--point-weight", "nan"]) == 2
+    assert "point_weight must be a finite number >= 0" in capsys.readouterr().err
     assert not (tmp_path / "run").exists()  # a refused configuration writes nothing
     cfg = config_from_args(build_parser().parse_args(base + ["--match-weight", "0.5", "--match-layer", "3",
                                                              "--match-head", "2"]))
@@ -407,6 +411,18 @@ def test_command_line_loss_weights_reach_the_config(tmp_path, capsys):
     assert cli_main(base + ["--flow-weight", "1", "--flow-layer", "6"]) == 2
     assert "flow_layer must be in [0, 6) or -1, got 6" in capsys.readouterr().err
 
+
+
+def test_depth_and_point_weights_scale_their_terms_of_the_objective():
+    batch = make_batch(DataConfig(batch=1, frames=2, height=H, width=W), 0)
+    model = CausalVGGT(MICRO, attention=AttentionImpl.XLA_DENSE)
+    out = causal_forward(model, _sensitive_params(), jnp.asarray(batch.images), 1)
+    objective, parts = losses.total_loss(out, to_device(batch), losses.LossConfig())
+    depth = sum(float(parts[f"depth_{k}"]) for k in ("conf", "reg", "grad"))
+    points = sum(float(parts[f"point_{k}"]) for k in ("conf", "reg", "grad"))
+    assert abs(depth) > 1e-3 and abs(points) > 1e-3
+    weighted, _ = losses.total_loss(out, to_device(batch), losses.LossConfig(depth_weight=4.0, point_weight=0.5))
+    np.testing.assert_allclose(float(weighted), float(objective) + 3.0 * depth - 0.5 * points, rtol=1e-5, atol=1e-5)
 
 
 def test_heads_on_a_subset_of_frames_equal_the_full_forward_there():
