@@ -25,8 +25,8 @@ from stac_jax.train.cli import build_parser, config_from_args, main as cli_main
 from stac_jax.train.data import Batch, DataConfig, make_batch, to_device
 from stac_jax.train.forward import causal_forward
 from stac_jax.attention import AttentionImpl
-from stac_jax.train.loop import (TrainConfig, Trainable, export_latest, fresh_state, init_params, train,
-                                  train_step_for)
+from stac_jax.train.loop import (SecondLength, TrainConfig, Trainable, export_latest, fresh_state, init_params,
+                                  train, train_step_for)
 from stac_jax.train.snapshot import main as snapshot_main
 from stac_jax.train.optim import OptimConfig
 from stac_jax.train.sizes import ModelSize, model_config
@@ -355,6 +355,41 @@ def test_killed_run_resumes_to_the_uninterrupted_result(tmp_path):
     out = _forward(2)(b.params, jnp.asarray(frames))
     assert all(np.isfinite(v).all() for v in streamed.values())
     np.testing.assert_allclose(np.asarray(out.depth)[0], streamed["depth"], rtol=2e-4, atol=2e-4)
+
+
+def test_a_second_length_is_interleaved_and_a_killed_mixed_run_resumes_to_the_uninterrupted_result(tmp_path,
+                                                                                                     monkeypatch):
+    import stac_jax.train.loop as loop
+
+    cfg = dataclasses.replace(CFG, second=SecondLength(frames=4, chunk=2))
+    args = ["--out", str(tmp_path / "whole"), "--steps", "4", "--model-size", "micro", "--frames", "2",
+            "--height", str(H), "--width", str(W), "--lr", "2e-3", "--warmup", "0", "--checkpoint-every", "2",
+            "--second-frames", "4", "--second-chunk", "2"]
+    assert config_from_args(build_parser().parse_args(args)) == cfg
+    assert TrainConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+    assert (cfg.phase(0), cfg.phase(2)) == (CFG, CFG)  # the first shape's steps share a plain run's compiled step
+    assert (cfg.phase(1).data.frames, cfg.phase(3).chunk, cfg.phase(1).second) == (4, 2, None)
+    rendered = []
+    monkeypatch.setattr(loop, "make_batch", lambda data, index: rendered.append((index, data.frames))
+                        or make_batch(data, index))
+    assert cli_main(args) == 0
+    assert rendered == [(0, 2), (1, 4), (2, 2), (3, 4)]  # steps 1 and 3 (0-based) take the second length
+    whole = json.loads((tmp_path / "whole" / "log.json").read_text())["entries"]
+    with pytest.raises(_Killed):  # killed after step 3 (a second-length step); its last checkpoint is step 2
+        train(cfg, tmp_path / "piece", log=_kill_at(3), log_every=1)
+    with pytest.raises(ValueError, match="differs in"):
+        train(CFG, tmp_path / "piece", resume=True)  # the same run without its second length is another run
+    resumed = train(cfg, tmp_path / "piece", resume=True, log=lambda _: None)
+    assert [e["objective"] for e in resumed.log] == [e["objective"] for e in whole]
+    a = stac_jax.load(tmp_path / "whole" / "final")
+    for x, y in zip(jax.tree.leaves(a.params), jax.tree.leaves(resumed.params)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    assert train_step_for(cfg.phase(1))[1]._cache_size() == 1  # one compile per shape, resumed run included
+    assert read_meta(resumed.final)["training"]["config"]["second"] == dataclasses.asdict(cfg.second)
+    for bad, message in ((["--second-frames", "3", "--second-chunk", "2"], "second length: frames"),
+                         (["--second-frames", "4", "--second-every", "1"], "every must be >= 2")):
+        with pytest.raises(ValueError, match=message):
+            config_from_args(build_parser().parse_args(["--out", "x", "--steps", "1"] + bad))
 
 
 def test_init_from_starts_at_the_checkpoints_params_and_refuses_another_model(tmp_path):

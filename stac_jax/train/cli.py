@@ -14,7 +14,7 @@ import sys
 from stac_jax.eval.synthetic.scene import TexturePattern
 from stac_jax.train.data import SCALE_FROM, DataConfig, DataWalk
 from stac_jax.train.forward import METHODS
-from stac_jax.train.loop import DTYPES, TrainConfig, Trainable, train
+from stac_jax.train.loop import DTYPES, SecondLength, TrainConfig, Trainable, train
 from stac_jax.train.losses import LossConfig, RotationLoss
 from stac_jax.train.optim import OptimConfig
 from stac_jax.train.sizes import ModelSize
@@ -39,6 +39,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--head-frames", type=int, default=0, metavar="K",
                    help="train the depth and point heads on K random frames of each sequence (new ones each step; "
                         "the trunk and camera head still see every frame); 0: all frames")
+    p.add_argument("--second-frames", type=int, default=0, metavar="S2",
+                   help="interleave a second sequence length: every --second-every-th step trains on S2-frame "
+                        "sequences (0: one length)")
+    p.add_argument("--second-chunk", type=int, default=1, help="causal chunk of the second length's steps")
+    p.add_argument("--second-head-frames", type=int, default=0, metavar="K2",
+                   help="the second length's --head-frames (0: all its frames)")
+    p.add_argument("--second-every", type=int, default=2, metavar="N",
+                   help="steps N-1, 2N-1, ... take the second length (2: alternate)")
     p.add_argument("--camera-weight", type=float, default=LossConfig.camera_weight,
                    help="weight of the camera (pose encoding) loss against depth and points (1 each)")
     p.add_argument("--depth-weight", type=float, default=LossConfig.depth_weight,
@@ -121,6 +129,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
                        init_seed=args.init_seed, init_from=args.init_from, pos_embed_std=args.pos_embed_std,
                        pos_embed_init=args.pos_embed_init, layer_scale_init=args.layer_scale_init,
                        qk_norm_init=args.qk_norm_init, trainable=Trainable(args.train_only),
+                       second=(SecondLength(args.second_frames, args.second_chunk, args.second_head_frames,
+                                            args.second_every) if args.second_frames else None),
                        checkpoint_every=args.checkpoint_every)
 
 

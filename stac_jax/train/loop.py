@@ -78,6 +78,27 @@ def sincos_table(grid: int, channels: int) -> np.ndarray:
 
 
 @dataclasses.dataclass(frozen=True)
+class SecondLength:
+    """A second sequence shape a run interleaves with its own: steps every−1, 2·every−1, ... train on `frames`-frame
+    sequences in causal chunks of `chunk`, the depth and point heads on `head_frames` of them (0: all). So one run
+    fits the camera to short and long streams at once (docs/TRAINING.md, session 29); each shape compiles its step."""
+
+    frames: int
+    chunk: int = 1
+    head_frames: int = 0
+    every: int = 2
+
+    def __post_init__(self):
+        if self.every < 2:
+            raise ValueError(f"the second length's every must be >= 2 (every step would be the second length: "
+                             f"set frames instead), got {self.every}")
+
+    def takes(self, step: int) -> bool:
+        """Whether step `step` (0-based) trains on this length."""
+        return step % self.every == self.every - 1
+
+
+@dataclasses.dataclass(frozen=True)
 class TrainConfig:
     size: ModelSize = ModelSize.SMALL
     data: DataConfig = DataConfig()
@@ -95,6 +116,7 @@ class TrainConfig:
     layer_scale_init: float = 0.01  # the fresh LayerScale gammas (VGGT's and DINOv2's 0.01; 1: full residual branches)
     qk_norm_init: float = 1.0  # the fresh q/k-norm scales: attention logits are bounded by qk_norm_init² · √D
     trainable: Trainable = Trainable.ALL  # which params the run updates
+    second: SecondLength | None = None  # a second sequence shape interleaved with `data`'s (None: one shape)
     checkpoint_every: int = 50
     keep: int = 2
 
@@ -102,6 +124,8 @@ class TrainConfig:
         object.__setattr__(self, "size", as_enum(ModelSize, self.size))
         object.__setattr__(self, "pos_embed_init", as_enum(PositionTable, self.pos_embed_init))
         object.__setattr__(self, "trainable", as_enum(Trainable, self.trainable))
+        if isinstance(self.second, dict):
+            object.__setattr__(self, "second", SecondLength(**self.second))
         if self.dtype not in DTYPES:
             raise ValueError(f"dtype must be one of {sorted(DTYPES)}, got {self.dtype!r}")
         if not 0.0 < self.pos_embed_std < float("inf"):
@@ -128,6 +152,20 @@ class TrainConfig:
                 raise ValueError(f"flow_layer must be in [0, {model.depth}) or -1, got {self.loss.flow_layer}")
         if self.chunk < 1 or self.data.frames % self.chunk:
             raise ValueError(f"frames ({self.data.frames}) must be a positive multiple of chunk ({self.chunk})")
+        if self.second is not None:
+            try:
+                self.phase(self.second.every - 1)  # the second shape's own checks
+            except ValueError as e:
+                raise ValueError(f"second length: {e}") from None
+
+    def phase(self, step: int) -> "TrainConfig":
+        """The one-shape config that trains step `step` (0-based): this run's shape, or its second one."""
+        if self.second is None:
+            return self
+        if not self.second.takes(step):
+            return dataclasses.replace(self, second=None)
+        data = dataclasses.replace(self.data, frames=self.second.frames, head_frames=self.second.head_frames)
+        return dataclasses.replace(self, data=data, chunk=self.second.chunk, second=None)
 
     @property
     def model(self) -> ModelConfig:
@@ -206,7 +244,7 @@ def train_step_for(cfg: TrainConfig):
 def fresh_state(cfg: TrainConfig):
     """(params, optimiser state) at step 0, committed to the default device like restored ones, so fresh and
     resumed runs share one compiled step (uncommitted arrays would compile it a second time)."""
-    optimizer, _ = train_step_for(cfg)
+    optimizer, _ = train_step_for(cfg.phase(0))  # one optimiser for every phase (the same optim and steps)
     params = (init_params(cfg.model, cfg.init_seed, cfg.pos_embed_std, cfg.pos_embed_init, cfg.layer_scale_init,
                           cfg.qk_norm_init) if cfg.init_from is None
               else _params_from(cfg))
@@ -379,7 +417,6 @@ def train(cfg: TrainConfig, out, resume: bool = False, time_limit_s: float | Non
 
     out = Path(out).absolute()
     _prepare_out(out, cfg, resume)
-    optimizer, step_fn = train_step_for(cfg)
     lr_at = schedule(cfg.optim, cfg.steps)
     options = ocp.CheckpointManagerOptions(max_to_keep=cfg.keep, enable_async_checkpointing=False)
     with ocp.CheckpointManager(out / "state", options=options) as manager:
@@ -397,12 +434,13 @@ def train(cfg: TrainConfig, out, resume: bool = False, time_limit_s: float | Non
         entries = [e for e in entries if e["step"] <= start]
         t0 = time.perf_counter()
         step = start
-        batch = to_device(make_batch(cfg.data, step)) if step < cfg.steps else None
+        batch = to_device(make_batch(cfg.phase(step).data, step)) if step < cfg.steps else None
         while step < cfg.steps:
             t_step = time.perf_counter()
+            step_fn = train_step_for(cfg.phase(step))[1]
             params, opt_state, metrics = step_fn(params, opt_state, batch)  # dispatched; runs in the background
             # the next batch is rendered while this step computes (the same batches as without the overlap)
-            batch = to_device(make_batch(cfg.data, step + 1)) if step + 1 < cfg.steps else None
+            batch = to_device(make_batch(cfg.phase(step + 1).data, step + 1)) if step + 1 < cfg.steps else None
             metrics = {k: float(v) for k, v in metrics.items()}  # blocks until the step is done
             step += 1
             entries.append({"step": step, "time_s": time.perf_counter() - t_step, "lr": float(lr_at(step - 1)),
