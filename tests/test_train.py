@@ -384,10 +384,21 @@ def test_a_second_length_is_interleaved_and_a_killed_mixed_run_resumes_to_the_un
     a = stac_jax.load(tmp_path / "whole" / "final")
     for x, y in zip(jax.tree.leaves(a.params), jax.tree.leaves(resumed.params)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    # the loop's second-length steps are the phase config's step (its frames and chunk) on that step's batch
+    optimizer, plain_step = train_step_for(CFG)
+    params, state = fresh_state(cfg)
+    params, state, first = plain_step(params, state, to_device(make_batch(CFG.data, 0)))
+    _, _, second = train_step_for(cfg.phase(1))[1](params, state, to_device(make_batch(cfg.phase(1).data, 1)))
+    assert [float(first["objective"]), float(second["objective"])] == [e["objective"] for e in whole[:2]]
     assert train_step_for(cfg.phase(1))[1]._cache_size() == 1  # one compile per shape, resumed run included
     assert read_meta(resumed.final)["training"]["config"]["second"] == dataclasses.asdict(cfg.second)
+    old = cfg.to_dict()
+    del old["second"]  # a run directory written before the option: one length
+    assert TrainConfig.from_dict(old) == CFG
     for bad, message in ((["--second-frames", "3", "--second-chunk", "2"], "second length: frames"),
-                         (["--second-frames", "4", "--second-every", "1"], "every must be >= 2")):
+                         (["--second-frames", "4", "--second-every", "1"], "every must be >= 2"),
+                         (["--second-chunk", "4", "--second-every", "3"],
+                          "--second-chunk, --second-every set .* needs --second-frames")):
         with pytest.raises(ValueError, match=message):
             config_from_args(build_parser().parse_args(["--out", "x", "--steps", "1"] + bad))
 

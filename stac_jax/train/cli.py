@@ -107,6 +107,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
     """The run's TrainConfig from the parsed command line (ValueError on an invalid combination)."""
+    unused = [f"--second-{name}" for name, given, default in (("chunk", args.second_chunk, 1),
+                                                               ("head-frames", args.second_head_frames, 0),
+                                                               ("every", args.second_every, 2)) if given != default]
+    if unused and not args.second_frames:
+        raise ValueError(f"{', '.join(unused)} set the second sequence length, which needs --second-frames S2")
     if args.train_only != Trainable.ALL.value and args.init_from is None:
         raise ValueError(f"--train-only {args.train_only} freezes every other param: it needs --init-from CKPT "
                          "(a trained model to keep), not a random initialisation")
