@@ -398,7 +398,8 @@ def test_a_second_length_is_interleaved_and_a_killed_mixed_run_resumes_to_the_un
     for bad, message in ((["--second-frames", "3", "--second-chunk", "2"], "second length: frames"),
                          (["--second-frames", "4", "--second-every", "1"], "every must be >= 2"),
                          (["--second-chunk", "4", "--second-every", "3"],
-                          "--second-chunk, --second-every set .* needs --second-frames")):
+                          "--second-chunk, --second-every set .* needs --second-frames"),
+                         (["--second-every", "2"], "--second-every set .* needs --second-frames")):
         with pytest.raises(ValueError, match=message):
             config_from_args(build_parser().parse_args(["--out", "x", "--steps", "1"] + bad))
 

@@ -42,11 +42,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--second-frames", type=int, default=0, metavar="S2",
                    help="interleave a second sequence length: every --second-every-th step trains on S2-frame "
                         "sequences (0: one length)")
-    p.add_argument("--second-chunk", type=int, default=1, help="causal chunk of the second length's steps")
-    p.add_argument("--second-head-frames", type=int, default=0, metavar="K2",
-                   help="the second length's --head-frames (0: all its frames)")
-    p.add_argument("--second-every", type=int, default=2, metavar="N",
-                   help="steps N-1, 2N-1, ... take the second length (2: alternate)")
+    p.add_argument("--second-chunk", type=int, default=None,
+                   help="causal chunk of the second length's steps (default 1)")
+    p.add_argument("--second-head-frames", type=int, default=None, metavar="K2",
+                   help="the second length's --head-frames (0, the default: all its frames)")
+    p.add_argument("--second-every", type=int, default=None, metavar="N",
+                   help="steps N-1, 2N-1, ... take the second length (2, the default: alternate)")
     p.add_argument("--camera-weight", type=float, default=LossConfig.camera_weight,
                    help="weight of the camera (pose encoding) loss against depth and points (1 each)")
     p.add_argument("--depth-weight", type=float, default=LossConfig.depth_weight,
@@ -107,11 +108,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
     """The run's TrainConfig from the parsed command line (ValueError on an invalid combination)."""
-    unused = [f"--second-{name}" for name, given, default in (("chunk", args.second_chunk, 1),
-                                                               ("head-frames", args.second_head_frames, 0),
-                                                               ("every", args.second_every, 2)) if given != default]
-    if unused and not args.second_frames:
-        raise ValueError(f"{', '.join(unused)} set the second sequence length, which needs --second-frames S2")
+    second_options = {name: value for name, value in (("chunk", args.second_chunk),
+                                                      ("head_frames", args.second_head_frames),
+                                                      ("every", args.second_every)) if value is not None}
+    if second_options and not args.second_frames:
+        flags = ", ".join("--second-" + name.replace("_", "-") for name in second_options)
+        raise ValueError(f"{flags} set the second sequence length, which needs --second-frames S2")
     if args.train_only != Trainable.ALL.value and args.init_from is None:
         raise ValueError(f"--train-only {args.train_only} freezes every other param: it needs --init-from CKPT "
                          "(a trained model to keep), not a random initialisation")
@@ -134,8 +136,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
                        init_seed=args.init_seed, init_from=args.init_from, pos_embed_std=args.pos_embed_std,
                        pos_embed_init=args.pos_embed_init, layer_scale_init=args.layer_scale_init,
                        qk_norm_init=args.qk_norm_init, trainable=Trainable(args.train_only),
-                       second=(SecondLength(args.second_frames, args.second_chunk, args.second_head_frames,
-                                            args.second_every) if args.second_frames else None),
+                       second=(SecondLength(args.second_frames, **second_options) if args.second_frames else None),
                        checkpoint_every=args.checkpoint_every)
 
 
