@@ -404,6 +404,25 @@ def test_a_second_length_is_interleaved_and_a_killed_mixed_run_resumes_to_the_un
             config_from_args(build_parser().parse_args(["--out", "x", "--steps", "1"] + bad))
 
 
+def test_the_second_length_draws_its_own_camera_steps():
+    cfg = config_from_args(build_parser().parse_args(
+        ["--out", "x", "--steps", "2", "--frames", "2", "--max-step-deg", "40", "--second-frames", "4",
+         "--second-max-step-deg", "6"]))
+    assert cfg.second == SecondLength(frames=4, max_step_deg=6.0)
+    assert (cfg.phase(0).data.max_step_deg, cfg.phase(1).data.max_step_deg) == (40.0, 6.0)
+    assert dataclasses.replace(cfg, second=SecondLength(frames=4)).phase(1).data.max_step_deg == 40.0  # unset: the run's
+
+    def turn_deg(data):  # the largest rotation between consecutive frames of the first rendered sequence
+        quat = make_batch(dataclasses.replace(data, height=H, width=W, matches=False), 1).pose_enc[0, :, 3:7]
+        return max(np.degrees(2 * np.arccos(min(1.0, abs(float(np.dot(a, b)))))) for a, b in zip(quat, quat[1:]))
+
+    assert turn_deg(cfg.phase(1).data) < 6.0 + 1.0 < turn_deg(dataclasses.replace(cfg.phase(1).data, max_step_deg=40.0))
+    for bad, message in ((["--second-frames", "4", "--second-max-step-deg", "70"], "second length: max_step_deg"),
+                         (["--second-max-step-deg", "10"], "--second-max-step-deg set .* needs --second-frames")):
+        with pytest.raises(ValueError, match=message):
+            config_from_args(build_parser().parse_args(["--out", "x", "--steps", "1"] + bad))
+
+
 def test_init_from_starts_at_the_checkpoints_params_and_refuses_another_model(tmp_path):
     first = train(CFG, tmp_path / "first", log=lambda m: None)
     tuned_cfg = TrainConfig(**{**CFG.__dict__, "steps": 1, "init_from": str(first.final),

@@ -48,6 +48,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the second length's --head-frames (0, the default: all its frames)")
     p.add_argument("--second-every", type=int, default=None, metavar="N",
                    help="steps N-1, 2N-1, ... take the second length (2, the default: alternate)")
+    p.add_argument("--second-max-step-deg", type=float, default=None, metavar="DEG",
+                   help="the second length's --max-step-deg (default: the run's)")
     p.add_argument("--camera-weight", type=float, default=LossConfig.camera_weight,
                    help="weight of the camera (pose encoding) loss against depth and points (1 each)")
     p.add_argument("--depth-weight", type=float, default=LossConfig.depth_weight,
@@ -110,7 +112,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     """The run's TrainConfig from the parsed command line (ValueError on an invalid combination)."""
     second_options = {name: value for name, value in (("chunk", args.second_chunk),
                                                       ("head_frames", args.second_head_frames),
-                                                      ("every", args.second_every)) if value is not None}
+                                                      ("every", args.second_every),
+                                                      ("max_step_deg", args.second_max_step_deg)) if value is not None}
     if second_options and not args.second_frames:
         flags = ", ".join("--second-" + name.replace("_", "-") for name in second_options)
         raise ValueError(f"{flags} set the second sequence length, which needs --second-frames S2")

@@ -80,13 +80,15 @@ def sincos_table(grid: int, channels: int) -> np.ndarray:
 @dataclasses.dataclass(frozen=True)
 class SecondLength:
     """A second sequence shape a run interleaves with its own: steps every−1, 2·every−1, ... train on `frames`-frame
-    sequences in causal chunks of `chunk`, the depth and point heads on `head_frames` of them (0: all). So one run
-    fits the camera to short and long streams at once (docs/TRAINING.md, session 29); each shape compiles its step."""
+    sequences in causal chunks of `chunk`, the depth and point heads on `head_frames` of them (0: all), their camera
+    steps drawn up to `max_step_deg` (None: the run's). So one run fits the camera to short and long streams at once
+    (docs/TRAINING.md, session 29); each shape compiles its step."""
 
     frames: int
     chunk: int = 1
     head_frames: int = 0
     every: int = 2
+    max_step_deg: float | None = None
 
     def __post_init__(self):
         if self.every < 2:
@@ -164,7 +166,9 @@ class TrainConfig:
             return self
         if not self.second.takes(step):
             return dataclasses.replace(self, second=None)
-        data = dataclasses.replace(self.data, frames=self.second.frames, head_frames=self.second.head_frames)
+        data = dataclasses.replace(self.data, frames=self.second.frames, head_frames=self.second.head_frames,
+                                   max_step_deg=(self.data.max_step_deg if self.second.max_step_deg is None
+                                                 else self.second.max_step_deg))
         return dataclasses.replace(self, data=data, chunk=self.second.chunk, second=None)
 
     @property
