@@ -65,3 +65,53 @@ def test_heldout_bench_training_seeds_are_training_seeds_only():
         hq.training_seeds(-1, 2)
     with pytest.raises(ValueError, match="sequences must be >= 1"):
         hq.training_seeds(0, 0)
+
+
+def _heldout_file(tmp_path, base_rows, cand_rows):
+    import json
+    data = dict(results={"base": dict(sequences=base_rows), "cand": dict(sequences=cand_rows)})
+    path = tmp_path / "heldout.json"
+    path.write_text(json.dumps(data))
+    return path, data
+
+
+def _row(seed, rng):
+    return dict(seed=seed, abs_rel=rng.uniform(0.1, 0.3), delta_125=rng.uniform(0.6, 0.9),
+                ate_percent=rng.uniform(2, 9), rpe_rot_deg=rng.uniform(1, 15), acc_m=rng.uniform(0.2, 0.5))
+
+
+def test_heldout_compare_is_the_paired_statistics_of_the_two_checkpoints_and_checks_the_rule(tmp_path):
+    import heldout_compare as hc
+    rng = np.random.default_rng(3)
+    base = [_row(1000 + i, rng) for i in range(24)]
+    cand = [dict(r, abs_rel=r["abs_rel"] * (1.02 if i % 3 else 0.9), ate_percent=r["ate_percent"] + 0.8 * (i % 2))
+            for i, r in enumerate(base)]
+    path, data = _heldout_file(tmp_path, base, cand)
+    out = hc.main([str(path), "--out", str(tmp_path / "out.json")])
+    b = np.array([r["abs_rel"] for r in base]); c = np.array([r["abs_rel"] for r in cand])
+    assert out["abs_rel"]["ratio"] == pytest.approx(c.mean() / b.mean())
+    assert out["abs_rel"]["better"] == 8  # every third sequence is 0.9x, the rest 1.02x
+    lo, hi = out["abs_rel"]["ratio_90pct"]
+    assert lo < out["abs_rel"]["ratio"] < hi
+    assert out["ate_percent"]["difference"] == pytest.approx(0.4)  # +0.8 on half of them
+    lo, hi = out["ate_percent"]["difference_90pct"]
+    assert lo < 0.4 < hi and out["ate_percent"]["better"] == 0
+    assert out["rpe_rot_deg"]["difference"] == pytest.approx(0.0) and out["delta_125"]["better"] == 0
+    assert out["rule"]["met"] and (tmp_path / "out.json").exists()
+    strict = hc.main([str(path), "--max-ate-points", "0.3", "--out", str(tmp_path / "strict.json")])
+    assert (strict["rule"]["abs_rel_met"], strict["rule"]["ate_met"], strict["rule"]["met"]) == (True, False, False)
+    swapped = hc.compare(data, "cand", "base")
+    assert swapped["ate_percent"]["difference"] == pytest.approx(-0.4) and swapped["ate_percent"]["better"] == 12
+
+
+def test_heldout_compare_refuses_unpaired_or_missing_checkpoints(tmp_path):
+    import heldout_compare as hc
+    rng = np.random.default_rng(4)
+    base = [_row(1000 + i, rng) for i in range(4)]
+    path, data = _heldout_file(tmp_path, base, [dict(r, seed=r["seed"] + 1) for r in base])
+    with pytest.raises(ValueError, match="different sequences"):
+        hc.compare(data, "base", "cand")
+    with pytest.raises(ValueError, match="'other' is not in the file"):
+        hc.compare(data, "base", "other")
+    with pytest.raises(SystemExit):
+        hc.main([str(tmp_path / "missing.json")])
