@@ -37,9 +37,17 @@ def bootstrap_difference_interval(candidate, baseline, level: float = 0.90, draw
 
 
 def _rows(data: dict, checkpoint: str) -> list[dict]:
+    """The checkpoint's per-sequence rows, each with a finite value of every compared metric (else ValueError)."""
     if checkpoint not in data["results"]:
         raise ValueError(f"checkpoint {checkpoint!r} is not in the file (it has {sorted(data['results'])})")
-    return data["results"][checkpoint]["sequences"]
+    rows = data["results"][checkpoint]["sequences"]
+    for row in rows:
+        for key in LOWER_IS_BETTER:
+            value = row.get(key)
+            if not isinstance(value, (int, float)) or not np.isfinite(value):
+                raise ValueError(f"checkpoint {checkpoint!r}, sequence {row.get('seed')}: {key} is {value!r}, "
+                                 f"not a finite number")
+    return rows
 
 
 def compare(data: dict, baseline: str, candidate: str) -> dict:

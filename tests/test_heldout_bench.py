@@ -115,3 +115,20 @@ def test_heldout_compare_refuses_unpaired_or_missing_checkpoints(tmp_path):
         hc.compare(data, "base", "other")
     with pytest.raises(SystemExit):
         hc.main([str(tmp_path / "missing.json")])
+
+
+def test_heldout_compare_refuses_a_missing_or_non_finite_metric(tmp_path):
+    import heldout_compare as hc
+    rng = np.random.default_rng(5)
+    base = [_row(1000 + i, rng) for i in range(4)]
+    nan_row = [dict(r, ate_percent=float("nan")) if i == 2 else r for i, r in enumerate(base)]
+    _, data = _heldout_file(tmp_path, base, nan_row)
+    with pytest.raises(ValueError, match="'cand', sequence 1002: ate_percent is nan, not a finite number"):
+        hc.compare(data, "base", "cand")
+    no_acc = [{k: v for k, v in r.items() if k != "acc_m"} for r in base]
+    path, data = _heldout_file(tmp_path, no_acc, base)
+    with pytest.raises(ValueError, match="'base', sequence 1000: acc_m is None"):
+        hc.compare(data, "base", "cand")
+    with pytest.raises(SystemExit):
+        hc.main([str(path), "--out", str(tmp_path / "out.json")])
+    assert not (tmp_path / "out.json").exists()  # a refused comparison writes nothing
