@@ -2,12 +2,13 @@
 as a percentage of the path (Sim(3)), point Acc — for one or more checkpoints, side by side on the same sequences.
 
     PYTHONPATH=. python bench/heldout_quality.py [--checkpoint DIR ...] [--sequences 24] [--frames 16]
-        [--first-seed 1002000] [--texture periodic|noise] [--max-step-deg 60]
+        [--first-seed 1002000] [--texture periodic|noise] [--max-step-deg 60] [--cache full|stac|...]
 
 Sequences: `make_sequence` of the held-out seeds HELD_OUT_START + 2000 + i by default (never drawn in training; not the
 sample, not tests/test_demo.py's OTHER_SEED), at the model's training size, with the sample's texture and camera
 steps unless told (`stac_jax.sample.SAMPLE_PATTERN`, `SAMPLE_MAX_STEP_DEG`), streamed with the full cache in
-chunks of 1 (the training forward's causality). The same scoring as `stac-jax reconstruct` (`ground_truth.score`).
+chunks of 1 (the training forward's causality), or with `--cache SPEC` (`stac`, `stac:NAME=VALUE`, `window:N`: the
+`stac-jax reconstruct --cache` syntax) in that policy's own chunks, as the demo streams. The same scoring as `stac-jax reconstruct` (`ground_truth.score`).
 `--training-seeds` scores training seeds instead (from `--first-seed`, which is then a training seed; a data
 seed's rooms are `stac_jax.train.data.sequence_seed`), for a gap between the rooms trained on and unseen ones.
 Writes bench/out/heldout_quality.json (means and medians per checkpoint, and every sequence's numbers).
@@ -22,6 +23,7 @@ import numpy as np
 
 import stac_jax
 from stac_jax.cli import DEMO_CHECKPOINT
+from stac_jax.config import CacheConfig
 from stac_jax.eval.synthetic.scene import TexturePattern
 from stac_jax.eval.synthetic.training import HELD_OUT_START, make_sequence
 from stac_jax.ground_truth import GroundTruth, score
@@ -61,12 +63,21 @@ def _truth(seq) -> GroundTruth:
                        seq.extrinsic.astype(np.float64))
 
 
+def stream_setup(cache: str, frames: int) -> tuple[CacheConfig, int | None]:
+    """The cache and chunk size a sequence streams with: `full` is the full cache in chunks of 1 (the training
+    forward's causality); any other spec is `CacheConfig.parse`d and streams in its policy's own chunks (None)."""
+    if cache == "full":
+        return CacheConfig.full(frames), 1
+    return CacheConfig.parse(cache, max_frames=frames), None
+
+
 def evaluate(model, seeds, frames: int, size: int, pattern: TexturePattern = SAMPLE_PATTERN,
-             max_step_deg: float = SAMPLE_MAX_STEP_DEG) -> list[dict]:
+             max_step_deg: float = SAMPLE_MAX_STEP_DEG, cache: str = "full") -> list[dict]:
+    config, chunk_size = stream_setup(cache, frames)
     rows = []
     for seed in seeds:
         seq = make_sequence(seed, frames, size, size, max_step_deg, pattern)
-        out = list(stac_jax.stream(list(seq.images), model, stac_jax.CacheConfig.full(frames), 1))
+        out = list(stac_jax.stream(list(seq.images), model, config, chunk_size))
         pred = {f: np.stack([np.asarray(getattr(r, f)) for r in out]) for f in ("depth", "world_points", "extrinsic")}
         err = score(_truth(seq), pred["depth"], pred["world_points"], pred["extrinsic"])
         cam = err["camera"]
@@ -97,17 +108,20 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=16)
     ap.add_argument("--texture", choices=[p.value for p in TexturePattern], default=SAMPLE_PATTERN.value)
     ap.add_argument("--max-step-deg", type=float, default=SAMPLE_MAX_STEP_DEG)
+    ap.add_argument("--cache", default="full",
+                    help="full (chunks of 1, the default) or a `stac-jax reconstruct --cache` spec in its own chunks")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "out", "heldout_quality.json"))
     args = ap.parse_args()
     pattern = TexturePattern(args.texture)
     try:
+        stream_setup(args.cache, args.frames)
         seeds = (training_seeds if args.training_seeds else held_out_seeds)(args.first_seed, args.sequences)
     except ValueError as err:
         ap.error(str(err))
     results = {}
     for path in args.checkpoint or [DEMO_CHECKPOINT]:
         model = stac_jax.load(path)
-        rows = evaluate(model, seeds, args.frames, model.config.img_size, pattern, args.max_step_deg)
+        rows = evaluate(model, seeds, args.frames, model.config.img_size, pattern, args.max_step_deg, args.cache)
         results[path] = dict(summary=summarise(rows), sequences=rows)
         s = results[path]["summary"]
         print(f"{path}: AbsRel {s['abs_rel_mean']:.3f} (median {s['abs_rel_median']:.3f})  "
@@ -119,7 +133,7 @@ def main() -> None:
     tmp = args.out + ".tmp"
     with open(tmp, "w") as f:
         json.dump(dict(split="train" if args.training_seeds else "held_out", seeds=seeds, frames=args.frames,
-                       texture=pattern.value, max_step_deg=args.max_step_deg, cache="full, chunk 1",
+                       texture=pattern.value, max_step_deg=args.max_step_deg, cache="full, chunk 1" if args.cache == "full" else f"{args.cache}, its own chunks",
                        targets=TARGETS, results=results),
                   f, indent=1)
     os.replace(tmp, args.out)

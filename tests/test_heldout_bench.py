@@ -41,7 +41,28 @@ def test_heldout_bench_renders_the_texture_and_camera_steps_it_is_told(monkeypat
         except StopIteration:
             pass
     assert [a[-2:] for a in asked] == [(60.0, TexturePattern.PERIODIC), (20.0, TexturePattern.NOISE)]
-    assert hq.evaluate.__defaults__ == (hq.SAMPLE_PATTERN, hq.SAMPLE_MAX_STEP_DEG)  # the sample's rooms by default
+    # the sample's rooms and the full cache in chunks of 1 by default
+    assert hq.evaluate.__defaults__ == (hq.SAMPLE_PATTERN, hq.SAMPLE_MAX_STEP_DEG, "full")
+
+
+def test_heldout_bench_streams_with_the_cache_it_is_told(monkeypatch):
+    from stac_jax.config import CachePolicy
+    model = stac_jax.load(DEMO_CHECKPOINT)
+    asked = []
+    real_stream = stac_jax.stream
+
+    def recording_stream(frames, model, cache, chunk_size):
+        asked.append((cache.policy, chunk_size))
+        return real_stream(frames, model, cache, chunk_size)
+
+    monkeypatch.setattr(stac_jax, "stream", recording_stream)
+    rows = {cache: hq.evaluate(model, [hq.FIRST_SEED], 4, model.config.img_size, cache=cache)[0]
+            for cache in ("full", "stac")}
+    assert asked == [(CachePolicy.FULL, 1), (CachePolicy.STAC, None)]  # STAC in its own (4-frame) chunks
+    assert all(np.isfinite(rows[c]["abs_rel"]) for c in rows)
+    assert rows["full"]["abs_rel"] != rows["stac"]["abs_rel"]  # one 4-frame chunk sees its own later frames
+    with pytest.raises(ValueError, match="unknown cache spec 'bogus'"):
+        hq.stream_setup("bogus", 4)
 
 
 def test_heldout_bench_seeds_start_where_asked_and_refuse_training_seeds():
