@@ -8,7 +8,8 @@ Sequences: `make_sequence` of the held-out seeds HELD_OUT_START + 2000 + i by de
 sample, not tests/test_demo.py's OTHER_SEED), at the model's training size, with the sample's texture and camera
 steps unless told (`stac_jax.sample.SAMPLE_PATTERN`, `SAMPLE_MAX_STEP_DEG`), streamed with the full cache in
 chunks of 1 (the training forward's causality), or with `--cache SPEC` (`stac`, `stac:NAME=VALUE`, `window:N`: the
-`stac-jax reconstruct --cache` syntax) in that policy's own chunks, as the demo streams. The same scoring as `stac-jax reconstruct` (`ground_truth.score`).
+`stac-jax reconstruct --cache` syntax) in that policy's own chunks, as the demo streams. The same scoring as
+`stac-jax reconstruct` (`ground_truth.score`).
 `--training-seeds` scores training seeds instead (from `--first-seed`, which is then a training seed; a data
 seed's rooms are `stac_jax.train.data.sequence_seed`), for a gap between the rooms trained on and unseen ones.
 Writes bench/out/heldout_quality.json (means and medians per checkpoint, and every sequence's numbers).
@@ -130,10 +131,11 @@ def main() -> None:
               f"RPE rot {s['rpe_rot_deg_mean']:.2f} deg  Acc {s['acc_m_mean']:.3f} m",
               flush=True)
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
+    cache_label = "full, chunk 1" if args.cache == "full" else f"{args.cache}, its own chunks"
     tmp = args.out + ".tmp"
     with open(tmp, "w") as f:
         json.dump(dict(split="train" if args.training_seeds else "held_out", seeds=seeds, frames=args.frames,
-                       texture=pattern.value, max_step_deg=args.max_step_deg, cache="full, chunk 1" if args.cache == "full" else f"{args.cache}, its own chunks",
+                       texture=pattern.value, max_step_deg=args.max_step_deg, cache=cache_label,
                        targets=TARGETS, results=results),
                   f, indent=1)
     os.replace(tmp, args.out)
